@@ -180,7 +180,8 @@ class BimanualTask(suite_base.Task):
 
     # ------------------------------------------------------------------ episode
     def initialize_episode(self, physics):
-        episode_seed = int(self.random.randint(0, 2**31 - 1))
+        forced, self._forced_episode_seed = getattr(self, "_forced_episode_seed", None), None
+        episode_seed = int(self.random.randint(0, 2**31 - 1)) if forced is None else forced
         rng = np.random.default_rng(episode_seed)
         params = self.sample_episode(rng, wide=self.variant == "randomized")
         template = self.templates[self.instruction_set][rng.integers(len(self.templates[self.instruction_set]))]
@@ -411,6 +412,22 @@ class BimanualEnvironment(control.Environment):
             bad = np.flatnonzero(~np.isfinite(arr)).tolist()
             raise ValueError(f"action has non-finite entries (NaN/inf) at indices {bad}; no physics step taken")
         return arr
+
+    def reset_to_episode(self, episode_seed: int) -> dm_env.TimeStep:
+        """Reset into the episode that ``episode_seed`` builds (layout, appearance, instruction).
+
+        The task's own random state is not advanced, so the episode sequence of ``reset()`` is
+        unchanged by calls to this method."""
+        if isinstance(episode_seed, bool) or not isinstance(episode_seed, (int, np.integer)) \
+                or not 0 <= int(episode_seed) < 2**31 - 1:
+            raise ValueError(f"episode_seed: expected an int in [0, 2**31 - 1), got {episode_seed!r}")
+        state = self._task.random.get_state()
+        self._task._forced_episode_seed = int(episode_seed)
+        try:
+            return self.reset()
+        finally:
+            self._task._forced_episode_seed = None
+            self._task.random.set_state(state)
 
     # ------------------------------------------------------------------ snapshot / restore
     def _get_physics_state(self) -> np.ndarray:

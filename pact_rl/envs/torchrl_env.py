@@ -9,6 +9,8 @@ Keys (``torchrl.data.vla.schema``), for cameras ``cams`` at ``image_size`` S:
 * ``"success"``: bool ``[1]``; ``"stage"``: int64 ``[1]`` (the task's reward stage, ACT's 0–4 for
   the ALOHA tasks); ``"diverged"``: bool ``[1]`` (the physics diverged and the episode ended);
   ``"episode_seed"``: int64 ``[1]`` (rebuilds the episode's randomization);
+* with ``sim_state=True``: ``("sim", "state")`` float64 ``[n]`` (MuJoCo integration state) and
+  ``("sim", "step")`` int64 ``[1]``, which ``pact_rl.envs.replay.SimReplayer`` restores;
 * ``"reward"`` = float(success), ``"terminated"`` on success or divergence, ``"truncated"`` at the
   step limit, ``"done"`` = either — the success contract of TorchRL's ``LiberoEnv``.
 
@@ -43,7 +45,7 @@ class BimanualEnv(EnvBase):
 
     def __init__(self, task: str, *, variant: str = "clean", cameras=CAMERAS, image_size: int = 96,
                  action_mode: str = "joint", seed: int | None = None, instructions: str = "train",
-                 max_steps: int = DEFAULT_MAX_STEPS, device=None):
+                 max_steps: int = DEFAULT_MAX_STEPS, sim_state: bool = False, device=None):
         super().__init__(device=device, batch_size=torch.Size([]))
         if isinstance(cameras, str):
             cameras = (cameras,)
@@ -52,6 +54,7 @@ class BimanualEnv(EnvBase):
                                   image_size=image_size, action_mode=action_mode, seed=seed,
                                   instructions=instructions, max_steps=max_steps)
         self.cameras = tuple(cameras)
+        self.sim_state = bool(sim_state)
         self._make_specs()
 
     def _make_specs(self) -> None:
@@ -77,6 +80,11 @@ class BimanualEnv(EnvBase):
             stage=Bounded(0, dm.task.max_stage, (1,), dtype=torch.int64, device=dev),
             episode_seed=Unbounded((1,), dtype=torch.int64, device=dev),
             shape=(), device=dev)
+        if self.sim_state:
+            n = self.dm_env._get_physics_state().shape[0]
+            self.observation_spec["sim"] = Composite(
+                state=Unbounded((n,), dtype=torch.float64, device=dev),
+                step=Unbounded((1,), dtype=torch.int64, device=dev), shape=(), device=dev)
         a = dm.action_spec()
         self.action_spec = Bounded(torch.tensor(np.array(a.minimum), dtype=torch.float32),
                                    torch.tensor(np.array(a.maximum), dtype=torch.float32),
@@ -94,14 +102,18 @@ class BimanualEnv(EnvBase):
         if self.cameras:
             observation["image"] = {c: torch.from_numpy(obs["images"][c]).permute(2, 0, 1).contiguous()
                                     for c in self.cameras}
-        return TensorDict({
+        out = {
             "observation": observation,
             "language_instruction": str(obs["language_instruction"]),
             "success": torch.tensor([bool(obs["success"])]),
             "diverged": torch.tensor([bool(obs["diverged"])]),
             "stage": torch.tensor([int(obs["stage"])], dtype=torch.int64),
             "episode_seed": torch.tensor([self.dm_env.task.episode.episode_seed], dtype=torch.int64),
-        }, batch_size=[], device=self.device)
+        }
+        if self.sim_state:
+            out["sim"] = {"state": torch.from_numpy(self.dm_env._get_physics_state()),
+                          "step": torch.tensor([self.dm_env._step_count], dtype=torch.int64)}
+        return TensorDict(out, batch_size=[], device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         ts = self.dm_env.reset()
