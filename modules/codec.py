@@ -43,6 +43,8 @@ __all__ = [
     "save_codec",
     "load_codec",
     "codec_fingerprint",
+    "PosteriorMean",
+    "open_latent_cache",
 ]
 
 
@@ -362,6 +364,13 @@ def _check_cameras(cameras: Sequence[str]) -> tuple[str, ...]:
     return cameras
 
 
+def _prefix(prefix, name: str) -> tuple[str, ...]:
+    prefix = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+    if not prefix or not all(isinstance(p, str) and p for p in prefix):
+        raise ValueError(f"{name}: expected a non-empty key prefix of strings, got {prefix!r}")
+    return prefix
+
+
 def _run_cameras(fn, tensors: list[torch.Tensor], trailing: int, what: str, keys) -> list[torch.Tensor]:
     """Flatten leading dims of each camera's tensor, run all cameras in one batch (shared weights), split."""
     lead = tensors[0].shape[:-trailing]
@@ -381,7 +390,8 @@ class CodecEncoder(TensorDictModuleBase):
         reads  ``("observation", "image", cam)``  uint8 ``[*lead, 3, H, W]`` (or float in [0, 1])
         writes ``("latents", cam)``               float32 ``[*lead, K, d_v]``
     ``*lead`` are arbitrary leading batch dims (e.g. ``[B, T]``); all cameras go through the same
-    codec weights in one batched pass.
+    codec weights in one batched pass. ``in_prefix`` / ``out_prefix`` move the keys (e.g.
+    ``in_prefix=("history", "image")`` encodes a history buffer).
 
     Examples:
         >>> import torch
@@ -396,11 +406,12 @@ class CodecEncoder(TensorDictModuleBase):
         torch.Size([2, 4, 32, 16])
     """
 
-    def __init__(self, codec: TiTokVAE, cameras: Sequence[str]):
+    def __init__(self, codec: TiTokVAE, cameras: Sequence[str], *,
+                 in_prefix: tuple[str, ...] = ("observation", "image"), out_prefix: tuple[str, ...] = ("latents",)):
         super().__init__()
         self.codec, self.cameras = _check_codec(codec), _check_cameras(cameras)
-        self.in_keys = [("observation", "image", c) for c in self.cameras]
-        self.out_keys = [("latents", c) for c in self.cameras]
+        self.in_keys = [(*_prefix(in_prefix, "in_prefix"), c) for c in self.cameras]
+        self.out_keys = [(*_prefix(out_prefix, "out_prefix"), c) for c in self.cameras]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         images = [tensordict.get(k) for k in self.in_keys]
@@ -416,6 +427,8 @@ class CodecDecoder(TensorDictModuleBase):
     Key contract, for each camera ``cam``:
         reads  ``("latents", cam)``         float ``[*lead, K, d_v]``
         writes ``("reconstruction", cam)``  float32 ``[*lead, 3, H, W]`` in [0, 1]
+    ``in_prefix`` / ``out_prefix`` move the keys: the world model's previews are
+    ``CodecDecoder(codec, cams, in_prefix=("forecast", "latents"), out_prefix=("forecast", "image"))``.
 
     Examples:
         >>> import torch
@@ -428,11 +441,12 @@ class CodecDecoder(TensorDictModuleBase):
         torch.Size([2, 4, 3, 96, 96])
     """
 
-    def __init__(self, codec: TiTokVAE, cameras: Sequence[str]):
+    def __init__(self, codec: TiTokVAE, cameras: Sequence[str], *,
+                 in_prefix: tuple[str, ...] = ("latents",), out_prefix: tuple[str, ...] = ("reconstruction",)):
         super().__init__()
         self.codec, self.cameras = _check_codec(codec), _check_cameras(cameras)
-        self.in_keys = [("latents", c) for c in self.cameras]
-        self.out_keys = [("reconstruction", c) for c in self.cameras]
+        self.in_keys = [(*_prefix(in_prefix, "in_prefix"), c) for c in self.cameras]
+        self.out_keys = [(*_prefix(out_prefix, "out_prefix"), c) for c in self.cameras]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         latents = [tensordict.get(k) for k in self.in_keys]
@@ -508,3 +522,46 @@ def codec_fingerprint(model: TiTokVAE) -> str:
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
         h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------------------------
+# latent cache (the world model's visual targets)
+
+
+class PosteriorMean(nn.Module):
+    """The codec's deterministic encoding as a plain module: uint8 images ``[B, 3, H, W]`` ->
+    posterior means ``[B, K, d_v]`` float32. The encoder interface of
+    :meth:`pact_rl.data.cache.FeatureCache.open_or_build`; its ``state_dict`` is the codec's, so
+    the cache is keyed by the codec weights."""
+
+    def __init__(self, codec: TiTokVAE):
+        super().__init__()
+        self.codec = _check_codec(codec)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.codec.encode(images)[0]
+
+
+def open_latent_cache(dataset, codec: TiTokVAE, *, cameras: Sequence[str] | None = None,
+                      cache_root=None, batch_size: int = 64, progress: bool = False):
+    """The memory-mapped cache of ``codec``'s posterior means over every frame of ``dataset``
+    (built on first use), keyed by the codec's weights and config and by the dataset.
+
+    Returns a :class:`pact_rl.data.cache.FeatureCache` with feature shape ``[K, d_v]`` per camera;
+    ``cache.meta["config"]["codec_fingerprint"]`` is :func:`codec_fingerprint` of the codec, the hash that
+    models trained on these latents record."""
+    from pact_rl.data.cache import FeatureCache
+
+    codec = _check_codec(codec)
+    if dataset.features:
+        sizes = {tuple(f["shape"][:2]) for k, f in dataset.features.items()
+                 if k.startswith("observation.images.")}
+        S = codec.config.image_size
+        if sizes and sizes != {(S, S)}:
+            raise ValueError(f"dataset images: expected {S}x{S} frames for this codec "
+                             f"(config.image_size={S}), the dataset at {dataset.root} has {sorted(sizes)}")
+    return FeatureCache.open_or_build(
+        dataset, PosteriorMean(codec), config={"codec_fingerprint": codec_fingerprint(codec),
+                                               "codec": codec.config.to_dict(), "output": "posterior_mean"},
+        name="codec-latents", cache_root=cache_root, cameras=cameras, batch_size=batch_size,
+        progress=progress)

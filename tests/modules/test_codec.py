@@ -429,3 +429,38 @@ def test_paper_preset_matches_titok_layout():
     mapped = titok_to_codec_state_dict(sd, model)  # raises on any unknown / missing / mis-shaped key
     assert set(mapped) == set(model.state_dict())
     assert len(sd) == len(mapped) == 2 * 24 * 12 + 26
+
+
+# ---------------------------------------------------------------------------------- latent cache
+def test_latent_cache_is_the_posterior_mean_keyed_by_codec_weights(tmp_path):
+    from pact_rl.modules.codec import codec_fingerprint, open_latent_cache
+    from tests.data.test_cache import CAMERAS, write_dataset
+
+    ds = write_dataset(tmp_path / "ds", seed=0)
+    torch.manual_seed(0)
+    codec = TiTokVAE(CodecConfig.tiny(image_size=32, patch_size=8, depth=1, decoder_depth=1))
+    cache = open_latent_cache(ds, codec, cache_root=tmp_path / "cache")
+    assert cache.built and cache.meta["config"]["codec_fingerprint"] == codec_fingerprint(codec)
+    assert cache.feature_shape("top") == (32, 16)
+    frames = torch.from_numpy(ds.episode_columns(1)["observation.images.wrist"]).permute(0, 3, 1, 2)
+    start = int(ds.episodes[1]["dataset_from_index"])
+    with torch.no_grad():
+        expected = codec.encode(frames)[0]
+    got = cache.gather("wrist", torch.arange(start, start + len(frames)))
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    assert set(cache.cameras) == set(CAMERAS)
+    # same weights -> reused; changed weights -> a new cache
+    assert not open_latent_cache(ds, codec, cache_root=tmp_path / "cache").built
+    with torch.no_grad():
+        codec.encoder.head.bias.add_(0.1)
+    other = open_latent_cache(ds, codec, cache_root=tmp_path / "cache")
+    assert other.built and other.root != cache.root
+
+
+def test_latent_cache_rejects_wrong_image_size(tmp_path):
+    from pact_rl.modules.codec import open_latent_cache
+    from tests.data.test_cache import write_dataset
+
+    ds = write_dataset(tmp_path / "ds", seed=0)
+    with pytest.raises(ValueError, match="image_size=96"):
+        open_latent_cache(ds, TiTokVAE(CodecConfig.tiny(depth=1, decoder_depth=1)), cache_root=tmp_path / "c")
