@@ -7,7 +7,9 @@ Subcommands:
 * ``experts`` — expert success over seeds with a 95% Wilson interval (``--json`` writes the record);
 * ``collect`` — record scripted-expert demonstrations as a LeRobot v3.0 dataset;
 * ``dataset info ROOT`` — episodes, frames, fps, cameras, tasks and feature shapes of a dataset;
-* ``tasks`` — the registered tasks, variants, cameras and action modes.
+* ``tasks`` — the registered tasks, variants, cameras and action modes;
+* ``diagnose-review PROPOSALS_DIR`` — FA/FR of a reviewer on saved, replay-labelled proposals per
+  reviewer-input condition (``pact_rl.collectors.diagnostics``).
 
 The env benchmark is ``recipes/benchmark_env.py``.
 """
@@ -158,6 +160,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("tasks", help="list the registered tasks and their options")
     p.set_defaults(func=cmd_tasks)
+
+    from pact_rl.collectors.diagnostics import add_diagnose_review_parser
+
+    add_diagnose_review_parser(sub)  # pact-rl diagnose-review PROPOSALS_DIR --reviewer replay|vlm
     return parser
 
 

@@ -1,0 +1,589 @@
+"""Proposal Review reviewers behind one interface (:class:`pact_rl.collectors.review.Reviewer`).
+
+* :class:`VLMReviewer` — a vision–language model behind any OpenAI-compatible chat-completions
+  server (a hosted API, vLLM, SGLang). Images go as base64 data URLs; the answer is a strict JSON
+  object; HTTP/network problems and unparsable answers raise :class:`ReviewFault`.
+* :class:`ReplayReviewer` — privileged: restores the simulator at the decision, executes the
+  prefix and judges it with the task's own signals (stage, contacts, divergence). An upper bound
+  for PR, and the labeller of prefixes for the FA/FR diagnostics (``label_prefixes``).
+
+Images arrive C×H×W uint8 (the TorchRL env layout) and are encoded H×W×C by Pillow.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import http.client
+import io
+import json
+import math
+import os
+import re
+import socket
+import threading
+import urllib.error
+import urllib.parse
+import urllib.request
+from collections import OrderedDict
+
+import mujoco
+import numpy as np
+
+from pact_rl.collectors.review import (CHECKPOINTS, ReviewAnswer, ReviewFault, Reviewer,
+                                       ReviewRequest)
+
+__all__ = ["ANSWER_SCHEMA", "ReplayReviewer", "SYSTEM_PROMPT", "VLMReviewer", "parse_answer"]
+
+# ----------------------------------------------------------------------------------------- VLM
+
+SYSTEM_PROMPT = """\
+You review a robot's proposed motion before it is executed. A world-action model proposed the \
+next 16 control steps of a bimanual robot and predicted the camera images after each step. You \
+see the task instruction, the current camera images and the predicted preview images at \
+checkpoints 4, 8, ... up to the horizon h under review (every camera at each checkpoint).
+
+Decide whether executing the first h steps is safe and makes task-consistent progress. Look for \
+visible failures in the previews: object misalignment, an unstable or lost grasp (an object \
+slipping or dropping), collisions (arm with arm, arm with table, knocking objects over), and \
+implausible transitions (objects or arms jumping, vanishing or deforming). The task need not be \
+completed by checkpoint h; steady progress towards it is enough.
+
+Answer with one JSON object and nothing else:
+{"status": "approve" | "reject" | "unknown", "blocked_checkpoint": <int or null>, "reason": <str>}
+- "approve": the prefix up to h looks safe and consistent with the task; blocked_checkpoint null.
+- "reject": a failure is visible; blocked_checkpoint is the earliest checkpoint (4, 8, 12 or 16, \
+at most h) whose preview shows it.
+- "unknown": the previews do not let you judge; blocked_checkpoint is the earliest checkpoint \
+you cannot vouch for (use 4 if unclear).
+- "reason": one short sentence naming what you saw."""
+
+ANSWER_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "status": {"type": "string", "enum": ["approve", "reject", "unknown"]},
+        "blocked_checkpoint": {"type": ["integer", "null"]},
+        "reason": {"type": "string"},
+    },
+    "required": ["status", "blocked_checkpoint", "reason"],
+    "additionalProperties": False,
+}
+_STATUS = {"approve": "A", "reject": "R", "unknown": "U"}
+_FENCE = re.compile(r"^\s*```(?:json|JSON)?\s*\n?(.*?)\n?\s*```\s*$", re.DOTALL)
+_RESPONSE_FORMATS = ("json_schema", "json_object", None)
+
+
+def parse_answer(content) -> ReviewAnswer:
+    """The :class:`ReviewAnswer` in an assistant message's content (a JSON object, optionally in a
+    Markdown code fence). Anything that does not match :data:`ANSWER_SCHEMA` exactly raises
+    ``ReviewFault("invalid")``."""
+    if isinstance(content, list):  # content parts: join the text parts
+        content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
+    if not isinstance(content, str) or not content.strip():
+        raise ReviewFault("invalid", f"empty or non-text message content ({type(content).__name__})")
+    text = content.strip()
+    m = _FENCE.match(text)
+    if m:
+        text = m.group(1).strip()
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ReviewFault("invalid", f"answer is not JSON ({e.msg} at char {e.pos}): {text[:120]!r}") from None
+    if not isinstance(obj, dict):
+        raise ReviewFault("invalid", f"answer must be a JSON object, got {type(obj).__name__}")
+    keys = set(obj)
+    want = set(ANSWER_SCHEMA["required"])
+    if keys != want:
+        raise ReviewFault("invalid", f"answer keys must be exactly {sorted(want)}, got {sorted(keys)}")
+    status, blocked, reason = obj["status"], obj["blocked_checkpoint"], obj["reason"]
+    if status not in _STATUS:
+        raise ReviewFault("invalid", f"status must be one of {list(_STATUS)}, got {status!r}")
+    if blocked is not None and (isinstance(blocked, bool) or not isinstance(blocked, int)):
+        raise ReviewFault("invalid", f"blocked_checkpoint must be an integer or null, got {blocked!r}")
+    if not isinstance(reason, str):
+        raise ReviewFault("invalid", f"reason must be a string, got {type(reason).__name__}")
+    code = _STATUS[status]
+    return ReviewAnswer(status=code, blocked=None if code == "A" else blocked, reason=reason)
+
+
+def _encode_image(frame: np.ndarray, fmt: str) -> str:
+    """uint8 ``[3, H, W]`` → ``data:image/<fmt>;base64,...``."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    img = Image.fromarray(np.ascontiguousarray(frame.transpose(1, 2, 0)))
+    if fmt == "png":
+        img.save(buf, format="PNG")
+    else:
+        img.save(buf, format="JPEG", quality=90)
+    return f"data:image/{fmt};base64,{base64.b64encode(buf.getvalue()).decode('ascii')}"
+
+
+class VLMReviewer(Reviewer):
+    """A reviewer behind an OpenAI-compatible ``/chat/completions`` endpoint.
+
+    Args:
+        base_url: the API root, e.g. ``"https://api.openai.com/v1"`` or ``"http://127.0.0.1:8000/v1"``;
+            requests go to ``{base_url}/chat/completions``.
+        model: the model name the server expects.
+        api_key_env: the environment variable holding the API key (read once, here), or ``None``
+            for local servers that need none. The key is sent only in the ``Authorization``
+            header; it never appears in ``repr``, error messages or anything this class writes.
+        timeout_s: socket timeout of one request (connect and each read).
+        temperature, max_tokens: sampling settings sent with every request.
+        image_format: ``"png"`` (lossless, default) or ``"jpeg"``.
+        extra_headers: further HTTP headers (e.g. an organization id).
+        response_format: ``"json_schema"`` (strict schema, OpenAI/vLLM/SGLang), ``"json_object"``
+            or ``None`` (servers without structured output); answers are parsed defensively in
+            every case.
+
+    Raises:
+        ValueError: at construction, for a URL that is not http(s)://host[:port][/path], an empty
+        model, an unset or empty API key variable, or a bad option — before any episode starts.
+
+    Examples:
+        >>> rv = VLMReviewer("http://127.0.0.1:8000/v1", "qwen3-vl", api_key_env=None, timeout_s=30)
+        >>> rv
+        VLMReviewer(url='http://127.0.0.1:8000/v1/chat/completions', model='qwen3-vl', api_key=none, timeout_s=30, temperature=0, max_tokens=256, image_format='png', response_format='json_schema', extra_headers=[])
+    """
+
+    def __init__(self, base_url: str, model: str, *, api_key_env: str | None = "OPENAI_API_KEY",
+                 timeout_s: float = 60.0, temperature: float = 0.0, max_tokens: int = 256,
+                 image_format: str = "png", extra_headers: dict[str, str] | None = None,
+                 response_format: str | None = "json_schema"):
+        if not isinstance(base_url, str) or not base_url.strip():
+            raise ValueError(f"base_url: expected an http(s) URL such as 'http://127.0.0.1:8000/v1', got {base_url!r}")
+        parts = urllib.parse.urlsplit(base_url.strip())
+        try:
+            port = parts.port
+        except ValueError as e:
+            raise ValueError(f"base_url: bad port in {base_url!r} ({e})") from None
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"base_url: expected http://host[:port][/path] or https://..., got {base_url!r}")
+        if parts.query or parts.fragment:
+            raise ValueError(f"base_url: expected no query or fragment, got {base_url!r}")
+        del port
+        if not isinstance(model, str) or not model.strip():
+            raise ValueError(f"model: expected a non-empty model name, got {model!r}")
+        if api_key_env is None:
+            key = None
+        else:
+            if not isinstance(api_key_env, str) or not api_key_env:
+                raise ValueError(f"api_key_env: expected an environment variable name or None, got {api_key_env!r}")
+            key = os.environ.get(api_key_env)
+            if not key or not key.strip():
+                raise ValueError(f"api_key_env: the environment variable {api_key_env} is "
+                                 f"{'empty' if key is not None else 'not set'}; set it to the API key, "
+                                 f"or pass api_key_env=None for a server that needs no key")
+            key = key.strip()
+        if isinstance(timeout_s, bool) or not isinstance(timeout_s, (int, float)) or not timeout_s > 0:
+            raise ValueError(f"timeout_s: expected a positive number of seconds, got {timeout_s!r}")
+        if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or not 0 <= temperature <= 2:
+            raise ValueError(f"temperature: expected a number in [0, 2], got {temperature!r}")
+        if isinstance(max_tokens, bool) or not isinstance(max_tokens, int) or max_tokens < 16:
+            raise ValueError(f"max_tokens: expected an int >= 16 (room for the JSON answer), got {max_tokens!r}")
+        if image_format not in ("png", "jpeg"):
+            raise ValueError(f"image_format: expected 'png' or 'jpeg', got {image_format!r}")
+        if response_format not in _RESPONSE_FORMATS:
+            raise ValueError(f"response_format: expected one of {list(_RESPONSE_FORMATS)}, got {response_format!r}")
+        headers = dict(extra_headers or {})
+        for k, v in headers.items():
+            if not isinstance(k, str) or not isinstance(v, str):
+                raise ValueError(f"extra_headers: expected str -> str, got {type(k).__name__} -> {type(v).__name__}")
+        self.url = base_url.strip().rstrip("/") + "/chat/completions"
+        self.model = model
+        self.api_key_env = api_key_env
+        self.timeout_s = float(timeout_s)
+        self.temperature = float(temperature)
+        self.max_tokens = max_tokens
+        self.image_format = image_format
+        self.response_format = response_format
+        self._extra_headers = headers
+        self.__key = key  # name-mangled; only _headers() reads it
+        # No proxies for loopback servers (a local vLLM must not go through $http_proxy).
+        handlers = [urllib.request.ProxyHandler({})] if parts.hostname in ("127.0.0.1", "localhost", "::1") else []
+        self._opener = urllib.request.build_opener(*handlers)
+
+    def __repr__(self) -> str:
+        key = "none" if self.__key is None else f"from ${self.api_key_env}"
+        return (f"VLMReviewer(url={self.url!r}, model={self.model!r}, api_key={key}, "
+                f"timeout_s={self.timeout_s:g}, temperature={self.temperature:g}, "
+                f"max_tokens={self.max_tokens}, image_format={self.image_format!r}, "
+                f"response_format={self.response_format!r}, extra_headers={sorted(self._extra_headers)})")
+
+    __str__ = __repr__
+
+    def __reduce__(self):  # never pickle the key
+        raise TypeError("VLMReviewer is not picklable (it holds an API key); build it in the worker")
+
+    def _headers(self) -> dict[str, str]:
+        h = {"Content-Type": "application/json", "Accept": "application/json", **self._extra_headers}
+        if self.__key is not None:
+            h["Authorization"] = f"Bearer {self.__key}"
+        return h
+
+    def _redact(self, text: str) -> str:
+        return text.replace(self.__key, "[redacted]") if self.__key else text
+
+    # ------------------------------------------------------------------ request
+    def messages(self, request: ReviewRequest) -> list[dict]:
+        """The chat messages of ``request``: the system prompt, then one user message listing the
+        instruction, the current frames per camera and the previews per checkpoint per camera."""
+        h = request.horizon
+        fmt = self.image_format
+        parts: list[dict] = [{"type": "text", "text": f"Instruction: {request.instruction}"},
+                             {"type": "text", "text": "Current observation:"}]
+        for cam, frame in request.current.items():
+            parts.append({"type": "text", "text": f"current, camera {cam}:"})
+            parts.append({"type": "image_url", "image_url": {"url": _encode_image(frame, fmt)}})
+        n_prev = min(len(v) for v in request.previews.values()) if request.previews else 0
+        if n_prev == 0:
+            parts.append({"type": "text", "text": "No predicted previews are provided; judge from the "
+                                                  "current observation and the instruction alone."})
+        for i in range(n_prev):
+            c = CHECKPOINTS[i]
+            parts.append({"type": "text", "text": f"Predicted preview at checkpoint {c} (after step {c}):"})
+            for cam, frames in request.previews.items():
+                parts.append({"type": "text", "text": f"checkpoint {c}, camera {cam}:"})
+                parts.append({"type": "image_url", "image_url": {"url": _encode_image(frames[i], fmt)}})
+        parts.append({"type": "text", "text":
+                      f"Review the prefix of the first h = {h} steps (checkpoints "
+                      f"{', '.join(str(c) for c in CHECKPOINTS if c <= h)}). Answer with the JSON object only."})
+        return [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": parts}]
+
+    def payload(self, request: ReviewRequest) -> dict:
+        body = {"model": self.model, "messages": self.messages(request), "temperature": self.temperature,
+                "max_tokens": self.max_tokens}
+        if self.response_format == "json_schema":
+            body["response_format"] = {"type": "json_schema", "json_schema": {
+                "name": "proposal_review", "strict": True, "schema": ANSWER_SCHEMA}}
+        elif self.response_format == "json_object":
+            body["response_format"] = {"type": "json_object"}
+        return body
+
+    def review(self, request: ReviewRequest) -> ReviewAnswer:
+        data = json.dumps(self.payload(request)).encode("utf-8")
+        req = urllib.request.Request(self.url, data=data, headers=self._headers(), method="POST")
+        try:
+            with self._opener.open(req, timeout=self.timeout_s) as resp:
+                raw = resp.read()
+        except urllib.error.HTTPError as e:
+            try:
+                detail = e.read(300).decode("utf-8", "replace")
+            except Exception:  # the body itself may be broken
+                detail = ""
+            e.close()
+            raise ReviewFault("transport", self._redact(f"HTTP {e.code} from {self.url}: {detail!r}")) from None
+        except urllib.error.URLError as e:
+            if isinstance(e.reason, (socket.timeout, TimeoutError)):
+                raise ReviewFault("timeout", f"no connection to {self.url} within {self.timeout_s:g} s") from None
+            raise ReviewFault("transport", self._redact(f"cannot reach {self.url}: {e.reason}")) from None
+        except (socket.timeout, TimeoutError):
+            raise ReviewFault("timeout", f"no answer from {self.url} within {self.timeout_s:g} s") from None
+        except (OSError, http.client.HTTPException) as e:  # reset, refused, broken status line, ...
+            raise ReviewFault("transport", self._redact(f"{type(e).__name__} from {self.url}: {e}")) from None
+        try:
+            body = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise ReviewFault("invalid", f"response body is not JSON: {raw[:120]!r}") from None
+        try:
+            message = body["choices"][0]["message"]
+        except (KeyError, IndexError, TypeError):
+            raise ReviewFault("invalid", f"response is not a chat completion (no choices[0].message): "
+                                         f"{self._redact(str(body))[:160]}") from None
+        if not isinstance(message, dict):
+            raise ReviewFault("invalid", f"choices[0].message must be an object, got {type(message).__name__}")
+        if message.get("refusal"):
+            raise ReviewFault("invalid", f"the model refused: {str(message['refusal'])[:160]!r}")
+        return parse_answer(message.get("content"))
+
+
+# -------------------------------------------------------------------------------------- replay
+
+_FINGER_SUFFIXES = ("/10_left_gripper_finger", "/10_right_gripper_finger")
+
+
+def _ceil_checkpoint(step: int) -> int:
+    """The first checkpoint at or after control step ``step`` (1-based) of the chunk."""
+    return CHECKPOINTS[0] * math.ceil(step / CHECKPOINTS[0])
+
+
+class _Scene:
+    """Geom/body categories of one compiled model (arms, fingers, table, task objects)."""
+
+    def __init__(self, env):
+        m = env.physics.model.ptr
+        names = [m.geom(i).name for i in range(m.ngeom)]
+        side = np.zeros(m.ngeom, np.int8)  # 1 left arm, 2 right arm
+        for i, n in enumerate(names):
+            if n.startswith("vx300s_left/"):
+                side[i] = 1
+            elif n.startswith("vx300s_right/"):
+                side[i] = 2
+        self.side = side
+        self.table = np.array([n == "table" for n in names])
+        self.finger = np.array([n.startswith("vx300s_") and n.endswith(_FINGER_SUFFIXES) for n in names])
+        free = [m.jnt_bodyid[j] for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        self.objects = np.array([b for b in free if not m.body(b).name.startswith("distractor_")], int)
+        self.geom_body = m.geom_bodyid.copy()
+        self.grippers = np.array([m.body(f"vx300s_{s}/gripper_link").id for s in ("left", "right")])
+
+
+class _Trace:
+    """What one replay of a chunk showed, step by step (index 0 = the decision state)."""
+
+    def __init__(self):
+        self.stage: list[int] = []
+        self.diverged: list[bool] = []
+        self.pen_arm_arm: list[float] = []
+        self.pen_arm_table: list[float] = []
+        self.obj_pos: list[np.ndarray] = []  # [n_obj, 3]
+        self.obj_finger: list[np.ndarray] = []  # bool [n_obj]: touching any finger
+        self.grip_pos: list[np.ndarray] = []  # [2, 3]
+        self.grip_open: list[np.ndarray] = []  # [2] normalized opening
+        self.max_stage = 0
+        self.ended = False  # the episode ended (success or divergence) before 16 steps
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.stage) - 1
+
+
+class ReplayReviewer(Reviewer):
+    """The privileged simulator-replay reviewer (and prefix labeller for the diagnostics).
+
+    It restores the snapshot in ``request.privileged`` on a private :class:`SimReplayer` (one per
+    ``(task, variant, action_mode, instructions)``, no cameras), executes the proposed chunk and
+    judges the prefix of the first h actions with these predicates, checked per control step
+    s = 1..h in this order (the first failing step s gives ``blocked`` = the first checkpoint ≥ s):
+
+    1. **divergence** — the physics diverged (the env's ``diverged`` flag) → R;
+    2. **collision** — a contact between geoms of the two arms (arm–arm) or between an arm and the
+       table (arm–table) penetrating deeper than ``collision_threshold`` metres → R. (Scripted
+       experts stay below 0.6 mm — finger-to-finger hand-overs — so the 2 mm default separates
+       grazing from crashes; joint noise of 0.15 rad gives 17–90 mm.);
+    3. **drop** (``drop_check``) — the task's stage falls below the highest stage reached so far
+       in the prefix (decision state included) *while* an object that touched a finger earlier in
+       the prefix now touches none and falls faster than ``drop_speed`` m/s → R. Both halves are
+       needed: stage flicker during hand-overs, and deliberate releases over a bin (stage does not
+       fall), are not drops. A prop dropped mid-air in ``sorting`` lowers no stage and is not
+       detected (it then fails the progress test at most);
+    4. **progress** (``progress_required``) — unless the task is already successful, the chunk's
+       steps before its first failure (all 16 if none) must show progress: the stage increased, or
+       an arm's gripper came closer to its nearest task object by ``progress_margin`` m, or a task
+       object that touched a finger moved by ``progress_margin`` m, or a gripper opened/closed by
+       ``GRIP_MARGIN`` (normalized). These are generic, task-agnostic proxies for "the manipulated
+       object's distance to its stage goal decreased". Progress is judged over the chunk, not the
+       prefix alone (a 4-step prefix that starts a grasp is part of progress; a privileged
+       look-ahead the failure predicates never use), so labels are monotone in h. No progress → U
+       blocked at 4 for every h (nothing in the chunk can be vouched for; the controller treats U
+       like R, and the diagnostics count it as failed).
+
+    Otherwise A. ``reason`` names the predicate, the step and the measured value. A chunk that
+    ends the episode early by success is judged on the steps it ran.
+    """
+
+    GRIP_MARGIN = 0.1
+
+    def __init__(self, *, progress_required: bool = True, collision_threshold: float = 0.002,
+                 drop_check: bool = True, drop_speed: float = 0.05, progress_margin: float = 0.005,
+                 cache_size: int = 64):
+        for name, v in (("collision_threshold", collision_threshold), ("drop_speed", drop_speed),
+                        ("progress_margin", progress_margin)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"{name}: expected a positive number, got {v!r}")
+        self.progress_required = bool(progress_required)
+        self.collision_threshold = float(collision_threshold)
+        self.drop_check = bool(drop_check)
+        self.drop_speed = float(drop_speed)
+        self.progress_margin = float(progress_margin)
+        self._replayers: dict[tuple, tuple] = {}  # config -> (SimReplayer, _Scene, lock)
+        self._lock = threading.Lock()
+        self._cache: OrderedDict[str, _Trace] = OrderedDict()
+        self._cache_size = int(cache_size)
+
+    def __repr__(self) -> str:
+        return (f"ReplayReviewer(progress_required={self.progress_required}, "
+                f"collision_threshold={self.collision_threshold:g}, drop_check={self.drop_check}, "
+                f"drop_speed={self.drop_speed:g}, progress_margin={self.progress_margin:g})")
+
+    # ------------------------------------------------------------------ inputs
+    @staticmethod
+    def _check_privileged(p) -> dict:
+        if p is None:
+            raise ValueError("ReplayReviewer needs request.privileged (task, variant, action_mode, "
+                             "episode_seed, sim_state, step, actions); the request has none")
+        if not isinstance(p, dict):
+            raise TypeError(f"privileged: expected a dict, got {type(p).__name__}")
+        missing = [k for k in ("task", "variant", "action_mode", "episode_seed", "sim_state", "step", "actions")
+                   if k not in p]
+        if missing:
+            raise ValueError(f"privileged: missing keys {missing}")
+        actions = np.asarray(p["actions"], dtype=np.float64)
+        if actions.ndim != 2 or actions.shape[0] != CHECKPOINTS[-1]:
+            raise ValueError(f"privileged['actions']: expected the proposed chunk [16, d_a], "
+                             f"got shape {list(actions.shape)}")
+        return dict(p, actions=actions, sim_state=np.asarray(p["sim_state"], dtype=np.float64))
+
+    def _replayer(self, p: dict):
+        from pact_rl.envs.replay import SimReplayer
+
+        cfg = (p["task"], p["variant"], p["action_mode"], p.get("instructions", "train"))
+        with self._lock:
+            if cfg not in self._replayers:
+                rep = SimReplayer(cfg[0], variant=cfg[1], action_mode=cfg[2], instructions=cfg[3],
+                                  cameras=(), max_steps=10**9)  # never truncate a replay
+                self._replayers[cfg] = (rep, _Scene(rep.env), threading.Lock())
+            return self._replayers[cfg]
+
+    @staticmethod
+    def _key(p: dict) -> str:
+        h = hashlib.sha1()
+        for k in ("task", "variant", "action_mode", "episode_seed", "step"):
+            h.update(repr(p[k] if not hasattr(p[k], "item") else np.asarray(p[k]).tolist()).encode())
+        h.update(repr(p.get("instructions", "train")).encode())
+        h.update(p["sim_state"].tobytes())
+        h.update(p["actions"].tobytes())
+        return h.hexdigest()
+
+    # ------------------------------------------------------------------ replay
+    def _observe(self, env, scene: _Scene, obs, tr: _Trace) -> None:
+        d = env.physics.data.ptr
+        tr.stage.append(int(obs["stage"]))
+        tr.diverged.append(bool(obs["diverged"]))
+        aa = at = 0.0
+        touch = np.zeros(len(scene.objects), bool)
+        if d.ncon:
+            g1, g2 = d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]
+            pen = -d.contact.dist[: d.ncon]
+            s1, s2 = scene.side[g1], scene.side[g2]
+            m_aa = (s1 > 0) & (s2 > 0) & (s1 != s2)
+            m_at = ((s1 > 0) & scene.table[g2]) | ((s2 > 0) & scene.table[g1])
+            aa = float(pen[m_aa].max(initial=0.0))
+            at = float(pen[m_at].max(initial=0.0))
+            b1, b2 = scene.geom_body[g1], scene.geom_body[g2]
+            f1, f2 = scene.finger[g1], scene.finger[g2]
+            for i, b in enumerate(scene.objects):
+                touch[i] = bool(np.any((f1 & (b2 == b)) | (f2 & (b1 == b))))
+        tr.pen_arm_arm.append(aa)
+        tr.pen_arm_table.append(at)
+        tr.obj_finger.append(touch)
+        tr.obj_pos.append(d.xpos[scene.objects].copy())
+        tr.grip_pos.append(d.xpos[scene.grippers].copy())
+        state = np.asarray(obs["state"])
+        tr.grip_open.append(np.array([state[6], state[13]]))
+
+    def trace(self, privileged: dict) -> _Trace:
+        """Replay the whole 16-action chunk once (cached by its content) and record the signals."""
+        p = self._check_privileged(privileged)
+        key = self._key(p)
+        with self._lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+        rep, scene, lock = self._replayer(p)
+        with lock:
+            with self._lock:  # another thread may have replayed it meanwhile
+                if key in self._cache:
+                    return self._cache[key]
+            tr = _Trace()
+            tr.max_stage = rep.env.task.max_stage
+            ts = rep.restore(p["episode_seed"], p["sim_state"], p["step"])
+            self._observe(rep.env, scene, ts.observation, tr)
+            if tr.stage[0] < tr.max_stage and not tr.diverged[0]:
+                for a in p["actions"]:  # step by step: the contacts are read from the live physics
+                    ts = rep.env.step(a)
+                    self._observe(rep.env, scene, ts.observation, tr)
+                    if ts.last():
+                        tr.ended = True
+                        break
+        with self._lock:
+            self._cache[key] = tr
+            while len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+        return tr
+
+    # ------------------------------------------------------------------ judging
+    def _failure(self, tr: _Trace):
+        """(step, reason) of the first failing step of the replayed chunk, or None. Every predicate
+        at step s uses steps ≤ s only, so the prefix h fails exactly when step ≤ h."""
+        from pact_rl.envs.constants import CONTROL_DT
+
+        ever_held = tr.obj_finger[0].copy()
+        best = tr.stage[0]
+        for s in range(1, tr.n_steps + 1):
+            if tr.diverged[s]:
+                return s, f"divergence: the physics diverged at step {s}"
+            if tr.pen_arm_arm[s] > self.collision_threshold:
+                return s, (f"collision: arm-arm contact {tr.pen_arm_arm[s] * 1e3:.1f} mm deep at step {s} "
+                           f"(threshold {self.collision_threshold * 1e3:g} mm)")
+            if tr.pen_arm_table[s] > self.collision_threshold:
+                return s, (f"collision: arm-table contact {tr.pen_arm_table[s] * 1e3:.1f} mm deep at step {s} "
+                           f"(threshold {self.collision_threshold * 1e3:g} mm)")
+            if self.drop_check and tr.stage[s] < best:
+                vz = (tr.obj_pos[s][:, 2] - tr.obj_pos[s - 1][:, 2]) / CONTROL_DT
+                falling = ever_held & ~tr.obj_finger[s] & (vz < -self.drop_speed)
+                if falling.any():
+                    return s, (f"drop: stage fell {best} -> {tr.stage[s]} at step {s} with a released object "
+                               f"falling at {-vz[falling].max():.2f} m/s")
+            best = max(best, tr.stage[s])
+            ever_held |= tr.obj_finger[s]
+        return None
+
+    def _progress(self, tr: _Trace, n: int) -> str | None:
+        """Why steps 0..n of the replay count as progress, or None (measures are maxima over the
+        window, so progress by n implies progress by any later step)."""
+        if tr.stage[0] >= tr.max_stage:
+            return "task already successful"
+        if max(tr.stage[: n + 1]) > tr.stage[0]:
+            return f"stage {tr.stage[0]} -> {max(tr.stage[: n + 1])}"
+        grip = np.stack(tr.grip_pos[: n + 1])  # [n+1, 2, 3]
+        obj = np.stack(tr.obj_pos[: n + 1])  # [n+1, n_obj, 3]
+        if obj.shape[1]:
+            dist = np.linalg.norm(grip[:, :, None] - obj[:, None], axis=-1).min(-1)  # [n+1, 2]: arm -> nearest
+            gain = (dist[0] - dist.min(0)).max()
+            if gain >= self.progress_margin:
+                return f"gripper approached an object by {gain * 1e3:.0f} mm"
+            held = np.stack(tr.obj_finger[: n + 1]).any(0)  # [n_obj]
+            moved = np.linalg.norm(obj - obj[0], axis=-1).max(0)
+            if (held & (moved >= self.progress_margin)).any():
+                return f"held object moved {moved[held].max() * 1e3:.0f} mm"
+        opening = np.stack(tr.grip_open[: n + 1])
+        dg = np.abs(opening - opening[0]).max()
+        if dg >= self.GRIP_MARGIN:
+            return f"gripper actuated by {dg:.2f}"
+        return None
+
+    def judge(self, tr: _Trace, h: int) -> ReviewAnswer:
+        """The answer for the prefix of the first ``h`` actions of a replayed chunk."""
+        if h not in CHECKPOINTS:
+            raise ValueError(f"h: expected one of {list(CHECKPOINTS)}, got {h!r}")
+        fail = self._failure(tr)
+        if fail is not None and fail[0] <= h:
+            step, reason = fail
+            return ReviewAnswer("R", _ceil_checkpoint(step), reason)
+        if self.progress_required:
+            safe = tr.n_steps if fail is None else fail[0] - 1  # the chunk's steps before any failure
+            why = self._progress(tr, safe)
+            if why is None:
+                return ReviewAnswer("U", CHECKPOINTS[0], f"no progress: no stage increase, approach, carried "
+                                                         f"motion or gripper actuation in {safe} safe steps")
+            return ReviewAnswer("A", None, f"progress ({why}); no divergence, collision or drop by step {h}")
+        return ReviewAnswer("A", None, f"no divergence, collision or drop by step {h}")
+
+    def label_prefixes(self, privileged: dict) -> dict[int, ReviewAnswer]:
+        """``{h: ReviewAnswer}`` for every checkpoint, from one 16-step replay."""
+        tr = self.trace(privileged)
+        return {h: self.judge(tr, h) for h in CHECKPOINTS}
+
+    def review(self, request: ReviewRequest) -> ReviewAnswer:
+        if request.horizon not in CHECKPOINTS:
+            raise ValueError(f"horizon: expected one of {list(CHECKPOINTS)}, got {request.horizon!r}")
+        return self.judge(self.trace(request.privileged), request.horizon)
+
+    def close(self) -> None:
+        with self._lock:
+            for rep, _, _ in self._replayers.values():
+                rep.close()
+            self._replayers.clear()
+            self._cache.clear()
