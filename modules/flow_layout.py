@@ -97,22 +97,23 @@ class PositionLayout:
 def position_layout(T: int, V: int, K: int, variant: str = "joint") -> PositionLayout:
     """The layout of a sequence with ``T`` transitions, ``V`` views and ``K`` latents per image.
 
-    Returns a :class:`PositionLayout` of length ``L = T*(1+V*K)`` (``joint``, ``visual_auxiliary``)
-    or ``L = T`` (``action_only``), ordered as in the module docstring.
+    Returns a :class:`PositionLayout` (CPU tensors) of length ``L = T*(1+V*K)`` (``joint``,
+    ``visual_auxiliary``) or ``L = T`` (``action_only``), ordered as in the module docstring.
     """
     T, V, K = (_check_positive_int(v, n) for v, n in ((T, "T"), (V, "V"), (K, "K")))
     check_variant(variant)
+    cpu = torch.device("cpu")  # explicit, so that building a model under `with torch.device("meta")` works
     if variant == "action_only":
-        j = torch.arange(T)
-        minus = torch.full((T,), -1, dtype=torch.long)
-        return PositionLayout(transition=j, modality=torch.zeros(T, dtype=torch.long), view=minus, slot=minus.clone())
+        minus = torch.full((T,), -1, dtype=torch.long, device=cpu)
+        return PositionLayout(transition=torch.arange(T, device=cpu),
+                              modality=torch.zeros(T, dtype=torch.long, device=cpu), view=minus, slot=minus.clone())
     P = 1 + V * K  # positions per transition block
-    within = torch.arange(P)  # 0 = action, 1.. = visual (view-major, then slot)
+    within = torch.arange(P, device=cpu)  # 0 = action, 1.. = visual (view-major, then slot)
     visual = within > 0
     view = torch.where(visual, (within - 1) // K, -1)
     slot = torch.where(visual, (within - 1) % K, -1)
     return PositionLayout(
-        transition=torch.arange(T).repeat_interleave(P),
+        transition=torch.arange(T, device=cpu).repeat_interleave(P),
         modality=visual.long().repeat(T),
         view=view.repeat(T),
         slot=slot.repeat(T),
