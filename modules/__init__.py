@@ -1,1 +1,48 @@
-"""TensorDict modules of PACT-WAM (history encoder, codec, flow sampler, reviewers, actor)."""
+"""TensorDict modules of PACT-WAM: history encoder, visual codec, joint flow sampler, reviewers, actor.
+
+Where things live (one file per component; ``pact_rl.modules.<file>``):
+
+* ``codec``    — the TiTok-style continuous 1-D VAE (``TiTokVAE``, ``CodecEncoder``, ``CodecDecoder``),
+  its checkpoints and latent cache; ``codec_titok`` loads the public ``titok_ll32_vae_c16`` weights;
+* ``history``  — the hierarchical history encoder (``HistoryEncoder``, ``history_tokens``), with its
+  config (``history_config``), frozen patch features (``history_features``) and Qwen3-VL plumbing
+  (``history_qwen``);
+* ``flow``     — the joint flow transformer (``position_layout``, ``attention_mask``,
+  ``FlowTransformer``), its CFM loss (``FlowMatchingLoss``) and Euler sampler (``JointFlowSampler``);
+* ``reviewers`` — Proposal Review reviewers (``VLMReviewer``, ``ReplayReviewer``);
+* ``actor``    — the composed TorchRL actor (``PactWAMPolicy``) and its history-buffer transform.
+
+Names are imported lazily (``pact_rl.modules.history_tokens`` loads ``history`` on first use), so
+importing the package does not pull in HF transformers.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "codec": ("CodecConfig", "TiTokVAE", "CodecEncoder", "CodecDecoder", "save_codec", "load_codec",
+              "codec_fingerprint", "open_latent_cache"),
+    "codec_titok": ("load_titok_checkpoint",),
+    "history": ("HistoryEncoderConfig", "HistoryEncoder", "history_tokens", "parse_allocation",
+                "save_history_encoder", "load_history_encoder"),
+    "flow": ("FlowConfig", "FlowTransformer", "PositionLayout", "position_layout", "attention_mask",
+             "FlowMatchingLoss", "JointFlowSampler", "euler_integrate", "save_flow", "load_flow"),
+    "reviewers": ("VLMReviewer", "ReplayReviewer"),
+    "actor": ("PactWAMPolicy", "history_transform", "load_policy"),
+}
+_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module 'pact_rl.modules' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -46,6 +46,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pact_rl import training
+
 DEFAULT_CONFIG = Path(__file__).with_suffix(".json")
 
 
@@ -125,49 +127,15 @@ class TrainCodecConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
-def _from_dict(cls, d: dict):
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(d) - set(fields)
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}; known: {sorted(fields)}")
-    kw = {}
-    for k, v in d.items():
-        default = fields[k].default_factory() if fields[k].default_factory is not dataclasses.MISSING \
-            else fields[k].default
-        kw[k] = _from_dict(type(default), v) if dataclasses.is_dataclass(default) else v
-    out = cls(**kw)
-    if isinstance(getattr(out, "betas", None), list):
-        out.betas = tuple(out.betas)
-    return out
-
-
 def config_from_dict(d: dict) -> TrainCodecConfig:
-    return _from_dict(TrainCodecConfig, d)
+    return training.config_from_dict(TrainCodecConfig, d)
 
 
 def config_to_dict(cfg: TrainCodecConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def apply_override(d: dict, item: str) -> None:
-    """``a.b.c=value`` into the nested dict ``d``; value parsed as JSON, else kept a string. Keys
-    must exist, except inside a dict-valued field (``codec.overrides.image_size=32``)."""
-    key, sep, raw = item.partition("=")
-    if not sep:
-        raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    parts, node = key.split("."), d
-    for i, p in enumerate(parts[:-1]):
-        if not isinstance(node.get(p), dict):
-            raise ValueError(f"--set {key}: {'.'.join(parts[:i + 1])} is not a config section")
-        node = node[p]
-    free = len(parts) > 2 and parts[-2] == "overrides"
-    if parts[-1] not in node and not free:
-        raise ValueError(f"--set {key}: unknown field {parts[-1]!r}; known: {sorted(node)}")
-    node[parts[-1]] = value
+apply_override = training.apply_override
 
 
 def parse_config(argv=None) -> tuple[TrainCodecConfig, bool]:
@@ -313,14 +281,7 @@ def make_optimizer(model: torch.nn.Module, cfg: OptimConfig, max_steps: int):
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}],
                             lr=cfg.lr, betas=tuple(cfg.betas))
-    warm = max(0, cfg.warmup_steps)
-
-    def factor(step: int) -> float:
-        if step < warm:
-            return (step + 1) / warm
-        t = min(1.0, (step - warm) / max(1, max_steps - warm))
-        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
-
+    factor = training.warmup_cosine(cfg.warmup_steps, max_steps, cfg.min_lr_ratio)
     return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
@@ -353,22 +314,7 @@ def make_loss(cfg: LossConfig):
     return loss_fn
 
 
-def autocast(device: str, enabled: bool, sdpa_backend: str = "auto"):
-    """bf16 autocast (when ``enabled``) and the attention-kernel choice (``TrainSection.sdpa_backend``)."""
-    import contextlib
-
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
-    if sdpa_backend not in ("auto", "default", "math"):
-        raise ValueError(f"sdpa_backend must be auto, default or math, got {sdpa_backend!r}")
-    kind = torch.device(device).type
-    use_math = sdpa_backend == "math" or (sdpa_backend == "auto" and enabled and kind == "cpu"
-                                          and torch.is_grad_enabled())
-    stack = contextlib.ExitStack()
-    if use_math:
-        stack.enter_context(sdpa_kernel(SDPBackend.MATH))
-    stack.enter_context(torch.autocast(device_type=kind, dtype=torch.bfloat16, enabled=enabled))
-    return stack
+autocast = training.autocast
 
 
 @torch.no_grad()
@@ -424,16 +370,7 @@ def write_contact_sheet(path: Path, originals: torch.Tensor, recons: torch.Tenso
 
 
 # ------------------------------------------------------------------------------------ checkpoints
-def checkpoint_dir(out: str | Path) -> Path:
-    return Path(out) / "checkpoints"
-
-
-def latest_checkpoint(out: str | Path) -> Path | None:
-    """The newest complete ``step-XXXXXXXX`` checkpoint directory in ``out``, or None."""
-    d = checkpoint_dir(out)
-    steps = sorted(p for p in d.glob("step-*") if p.is_dir() and not p.name.endswith(".partial")
-                   and (p / "train_state.pt").exists()) if d.exists() else []
-    return steps[-1] if steps else None
+checkpoint_dir, latest_checkpoint = training.checkpoint_dir, training.latest_checkpoint
 
 
 def save_checkpoint(cfg: TrainCodecConfig, model, opt, sched, batches: FrameBatches,
@@ -442,22 +379,14 @@ def save_checkpoint(cfg: TrainCodecConfig, model, opt, sched, batches: FrameBatc
     and renamed (atomic on one filesystem); keeps the newest ``train.keep_ckpts``."""
     from pact_rl.modules.codec import save_codec
 
-    final = checkpoint_dir(cfg.out) / f"step-{step:08d}"
-    partial = final.with_name(final.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
-    save_codec(partial / "codec", model)
-    torch.save({"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                "batches": batches.state_dict(), "torch_rng": torch.get_rng_state(),
-                "numpy_rng": np.random.get_state(), "config": config_to_dict(cfg)},
-               partial / "train_state.pt")
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(partial, final)
-    old = sorted(p for p in checkpoint_dir(cfg.out).glob("step-*")
-                 if p.is_dir() and not p.name.endswith(".partial"))
-    for p in old[: max(0, len(old) - max(1, cfg.train.keep_ckpts))]:
-        shutil.rmtree(p, ignore_errors=True)
-    return final
+    def write(partial: Path) -> None:
+        save_codec(partial / "codec", model)
+        torch.save({"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                    "batches": batches.state_dict(), "torch_rng": torch.get_rng_state(),
+                    "numpy_rng": np.random.get_state(), "config": config_to_dict(cfg)},
+                   partial / "train_state.pt")
+
+    return training.commit_checkpoint(cfg.out, step, write, cfg.train.keep_ckpts)
 
 
 def load_checkpoint(path: Path, model, opt, sched, batches: FrameBatches) -> int:

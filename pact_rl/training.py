@@ -1,0 +1,134 @@
+"""Pieces every training recipe shares: typed configs from JSON + ``--set`` overrides, the warm-up +
+cosine schedule, bf16 autocast with the CPU attention-kernel choice, and step checkpoint folders.
+
+The recipes (``recipes/train_codec.py``, ``recipes/train_wam.py``) keep their own config
+dataclasses and ``main``; this module holds only what would otherwise be copied between them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+
+import torch
+
+__all__ = ["config_from_dict", "apply_override", "warmup_cosine", "autocast", "checkpoint_dir",
+           "latest_checkpoint", "commit_checkpoint"]
+
+
+# ----------------------------------------------------------------------------------------- config
+def config_from_dict(cls, d: dict):
+    """Build dataclass ``cls`` from nested dict ``d``; unknown fields raise (naming the section and
+    the known fields); nested dataclass fields recurse; list values of tuple-typed defaults become
+    tuples."""
+    if not isinstance(d, dict):
+        raise TypeError(f"{cls.__name__}: expected a JSON object, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}; known: {sorted(fields)}")
+    kw = {}
+    for k, v in d.items():
+        f = fields[k]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(default):
+            kw[k] = config_from_dict(type(default), v)
+        elif isinstance(default, tuple) and isinstance(v, list):
+            kw[k] = tuple(v)
+        else:
+            kw[k] = v
+    return cls(**kw)
+
+
+def apply_override(d: dict, item: str) -> None:
+    """``a.b.c=value`` into the nested dict ``d``; value parsed as JSON, else kept a string. Keys
+    must exist, except inside a dict-valued ``overrides`` field (``codec.overrides.image_size=32``)."""
+    key, sep, raw = item.partition("=")
+    if not sep:
+        raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    parts, node = key.split("."), d
+    for i, p in enumerate(parts[:-1]):
+        if not isinstance(node.get(p), dict):
+            raise ValueError(f"--set {key}: {'.'.join(parts[:i + 1])} is not a config section")
+        node = node[p]
+    free = len(parts) > 2 and parts[-2] == "overrides"
+    if parts[-1] not in node and not free:
+        raise ValueError(f"--set {key}: unknown field {parts[-1]!r}; known: {sorted(node)}")
+    node[parts[-1]] = value
+
+
+# --------------------------------------------------------------------------------------- schedule
+def warmup_cosine(warmup_steps: int, max_steps: int, min_lr_ratio: float):
+    """LR factor of step ``k``: linear warm-up ``(k+1)/warmup`` for ``warmup_steps`` steps, then
+    cosine decay from 1 to ``min_lr_ratio`` at ``max_steps`` (for ``torch.optim.lr_scheduler.LambdaLR``)."""
+    warm = max(0, int(warmup_steps))
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        t = min(1.0, (step - warm) / max(1, max_steps - warm))
+        return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+
+    return factor
+
+
+# ---------------------------------------------------------------------------------------- autocast
+def autocast(device: str, enabled: bool, sdpa_backend: str = "auto"):
+    """bf16 autocast (when ``enabled``) plus the attention-kernel choice.
+
+    ``sdpa_backend``: ``"auto"`` = PyTorch's math kernel for steps that record gradients under bf16
+    on CPU (the CPU flash-attention backward in bf16 measured several times slower than fp32's),
+    PyTorch's default otherwise (incl. inference, where bf16 flash attention is the fastest);
+    ``"default"``; ``"math"``."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    if sdpa_backend not in ("auto", "default", "math"):
+        raise ValueError(f"sdpa_backend: expected auto, default or math, got {sdpa_backend!r}")
+    kind = torch.device(device).type
+    use_math = sdpa_backend == "math" or (sdpa_backend == "auto" and enabled and kind == "cpu"
+                                          and torch.is_grad_enabled())
+    stack = contextlib.ExitStack()
+    if use_math:
+        stack.enter_context(sdpa_kernel(SDPBackend.MATH))
+    stack.enter_context(torch.autocast(device_type=kind, dtype=torch.bfloat16, enabled=enabled))
+    return stack
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+def checkpoint_dir(out: str | Path) -> Path:
+    return Path(out) / "checkpoints"
+
+
+def latest_checkpoint(out: str | Path) -> Path | None:
+    """The newest complete ``step-XXXXXXXX`` checkpoint directory under ``<out>/checkpoints``
+    (complete = renamed from ``.partial`` and holding ``train_state.pt``), or None."""
+    d = checkpoint_dir(out)
+    steps = sorted(p for p in d.glob("step-*") if p.is_dir() and not p.name.endswith(".partial")
+                   and (p / "train_state.pt").exists()) if d.exists() else []
+    return steps[-1] if steps else None
+
+
+def commit_checkpoint(out: str | Path, step: int, write, keep: int) -> Path:
+    """Build ``<out>/checkpoints/step-XXXXXXXX`` atomically: ``write(partial_dir)`` fills a
+    ``.partial`` directory which is then renamed; keeps the newest ``keep`` checkpoints."""
+    final = checkpoint_dir(out) / f"step-{step:08d}"
+    partial = final.with_name(final.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    write(partial)
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(partial, final)
+    old = sorted(p for p in checkpoint_dir(out).glob("step-*")
+                 if p.is_dir() and not p.name.endswith(".partial"))
+    for p in old[: max(0, len(old) - max(1, keep))]:
+        shutil.rmtree(p, ignore_errors=True)
+    return final
