@@ -48,6 +48,8 @@ __all__ = [
 ]
 
 
+INIT_LOGVAR = -8.0  # initial posterior log-variance (see TiTokVAE.__init__)
+
 # ----------------------------------------------------------------------------------------------
 # config
 
@@ -284,6 +286,12 @@ class TiTokVAE(nn.Module):
         for block in (*self.encoder.blocks, *self.decoder.blocks):
             nn.init.zeros_(block.attn.proj.weight)
             nn.init.zeros_(block.mlp.c_proj.weight)
+        # Posterior std starts small (logvar bias -8, std ~0.02): with logvar ~0 at init the sampled
+        # latent is unit noise around a mean of std ~0.2, the decoder sees no signal and settles on the
+        # dataset-mean image (observed: 16 dB after 850 steps on transfer_cube). The KL term (tiny
+        # weight) is free to raise the std later.
+        with torch.no_grad():
+            self.encoder.head.bias[config.latent_dim:] = INIT_LOGVAR
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:

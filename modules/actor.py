@@ -1,0 +1,232 @@
+"""The PACT-WAM actor: history encoder -> joint flow sampler -> codec decoder, as one TorchRL actor.
+
+``PactWAMPolicy`` is a ``TensorDictSequential`` of three TensorDict modules:
+
+1. ``HistoryEncoder`` (``modules/history.py``): ``("history", "image", cam)`` uint8
+   ``[B, N, 3, S, S]`` + ``"language_instruction"`` -> ``("context", "hidden")`` /
+   ``("context", "mask")``;
+2. ``JointFlowSampler`` (``modules/flow_sampler.py``): context -> ``("vla_action", "chunk")``
+   float32 ``[B, T, d_a]`` in physical units (TorchRL's VLA chunk key) and, for the ``joint``
+   variant, ``("forecast", "latents", cam)`` ``[B, T, K, d_v]``;
+3. ``CodecDecoder`` (``modules/codec.py``), joint variant only: latents ->
+   ``("forecast", "image", cam)`` float32 ``[B, T, 3, S, S]`` in [0, 1], the decoded previews of
+   ``O_{t+1} .. O_{t+T}`` that Proposal Review shows its reviewers.
+
+The history comes from the env: :func:`history_transform` is a TorchRL transform (an unsqueeze and
+TorchRL's ``CatFrames`` with ``padding="same"``) that keeps the last ``N`` frames of every camera
+under ``("history", "image", cam)`` and repeats the earliest frame at episode start, as the
+training windows do (``pact_rl.data.windows``). Executing chunks is the job of
+``torchrl.modules.MultiStepActorWrapper`` (fixed horizons) or ``pact_rl.collectors`` (Proposal
+Review); the actor is called once per decision.
+
+Checkpoints (written by ``recipes/train_wam.py``, read by :func:`load_policy`) are directories::
+
+    policy.json           format, cameras, allocation, variant, action_dim, codec fingerprint, ...
+    history/              save_history_encoder (incl. its frozen codec patch features)
+    flow.safetensors/.json  save_flow
+    codec.safetensors/.json save_codec (the decoder of the previews; its fingerprint is recorded)
+    normalizers/action.json, normalizers/latents.<cam>.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.envs import CatFrames, Compose, UnsqueezeTransform
+
+from pact_rl.data.normalizers import Normalizer
+from pact_rl.modules.codec import CodecDecoder, TiTokVAE, codec_fingerprint, load_codec
+from pact_rl.modules.flow import JointFlowSampler, load_flow
+from pact_rl.modules.history import HistoryEncoder, load_history_encoder
+
+__all__ = ["PactWAMPolicy", "history_transform", "load_policy", "POLICY_FORMAT"]
+
+POLICY_FORMAT = "pact_rl.policy/1"
+
+
+def history_transform(cameras: Sequence[str], num_frames: int, *,
+                      in_prefix: tuple[str, ...] = ("observation", "image"),
+                      out_prefix: tuple[str, ...] = ("history", "image")) -> Compose:
+    """The history buffer as a TorchRL transform for the env.
+
+    For each camera, ``(*in_prefix, cam)`` uint8 ``[*B, 3, H, W]`` -> ``(*out_prefix, cam)`` uint8
+    ``[*B, num_frames, 3, H, W]``, oldest -> newest (index -1 = the current frame). At reset the
+    buffer holds ``num_frames`` copies of the first frame (``CatFrames(padding="same")``), so the
+    earliest frame repeats until the episode has ``num_frames`` frames.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv, SerialEnv
+        >>> from pact_rl.envs import make_env
+        >>> env = TransformedEnv(SerialEnv(2, lambda: make_env("transfer_cube", cameras=("top",))),
+        ...                      history_transform(("top",), 16))
+        >>> env.reset()["history", "image", "top"].shape
+        torch.Size([2, 16, 3, 96, 96])
+    """
+    if isinstance(cameras, str):
+        cameras = (cameras,)
+    cameras = tuple(cameras)
+    if not cameras or not all(isinstance(c, str) and c for c in cameras):
+        raise ValueError(f"cameras: expected a non-empty sequence of camera names, got {cameras!r}")
+    if isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < 1:
+        raise ValueError(f"num_frames: expected an int >= 1, got {num_frames!r}")
+    src = [(*in_prefix, c) for c in cameras]
+    dst = [(*out_prefix, c) for c in cameras]
+    return Compose(UnsqueezeTransform(dim=-4, in_keys=src, out_keys=dst),
+                   CatFrames(num_frames, dim=-4, in_keys=dst, padding="same"))
+
+
+class PactWAMPolicy(TensorDictSequential):
+    """History encoder -> joint flow sampler -> codec decoder (see the module docstring).
+
+    Key contract (``B`` decisions):
+        reads  ``("history", "image", cam)`` uint8 ``[B, N, 3, S, S]`` for each camera, and
+               ``"language_instruction"``;
+        writes ``("context", "hidden" | "mask")``, ``("vla_action", "chunk")`` float32
+               ``[B, T, d_a]`` (physical units), and for the joint variant
+               ``("forecast", "latents", cam)`` ``[B, T, K, d_v]`` and ``("forecast", "image", cam)``
+               float32 ``[B, T, 3, S, S]`` in [0, 1].
+
+    Args:
+        history_encoder: a ``HistoryEncoder``.
+        sampler: a ``JointFlowSampler`` over the same cameras, whose flow's context width equals
+            the encoder's.
+        codec: the codec whose latents the flow forecasts; decodes the previews (joint variant).
+            ``None`` (or a non-joint variant) writes no previews.
+        bf16: run the networks under CPU/CUDA bf16 autocast (outputs stay float32).
+        metadata: free-form provenance kept on the policy (e.g. the checkpoint's ``policy.json``).
+
+    The forward runs without gradients: the actor is for execution; training uses the modules
+    and ``FlowMatchingLoss`` directly.
+    """
+
+    def __init__(self, history_encoder: HistoryEncoder, sampler: JointFlowSampler,
+                 codec: TiTokVAE | None = None, *, bf16: bool = False, metadata: dict | None = None):
+        if not isinstance(history_encoder, HistoryEncoder):
+            raise TypeError(f"history_encoder: expected a HistoryEncoder, got {type(history_encoder).__name__}")
+        if not isinstance(sampler, JointFlowSampler):
+            raise TypeError(f"sampler: expected a JointFlowSampler, got {type(sampler).__name__}")
+        cams = tuple(history_encoder.config.cameras)
+        if tuple(sampler.cameras) != cams:
+            raise ValueError(f"sampler.cameras: expected the history encoder's cameras {list(cams)}, "
+                             f"got {list(sampler.cameras)}")
+        flow_cfg = sampler.flow.config
+        if flow_cfg.context_dim != history_encoder.context_dim:
+            raise ValueError(f"sampler: the flow's context_dim is {flow_cfg.context_dim}, the history "
+                             f"encoder's context width is {history_encoder.context_dim}")
+        modules = [history_encoder, sampler]
+        joint = flow_cfg.variant == "joint"
+        if joint and codec is not None:
+            if not isinstance(codec, TiTokVAE):
+                raise TypeError(f"codec: expected a TiTokVAE, got {type(codec).__name__}")
+            if (codec.config.latent_tokens, codec.config.latent_dim) != (flow_cfg.latent_tokens, flow_cfg.latent_dim):
+                raise ValueError(f"codec: latents are [{codec.config.latent_tokens}, {codec.config.latent_dim}], "
+                                 f"the flow forecasts [{flow_cfg.latent_tokens}, {flow_cfg.latent_dim}]")
+            modules.append(CodecDecoder(codec, cams, in_prefix=("forecast", "latents"),
+                                        out_prefix=("forecast", "image")))
+        super().__init__(*modules)
+        self.cameras = cams
+        self.bf16 = bool(bf16)
+        self.metadata = dict(metadata or {})
+        self.decodes_previews = joint and codec is not None
+
+    @property
+    def history_encoder(self) -> HistoryEncoder:
+        return self.module[0]
+
+    @property
+    def sampler(self) -> JointFlowSampler:
+        return self.module[1]
+
+    @property
+    def num_frames(self) -> int:
+        """N, the history frames the env's ``history_transform`` must keep."""
+        return self.history_encoder.config.num_frames
+
+    @property
+    def horizon(self) -> int:
+        return self.sampler.flow.config.horizon
+
+    @property
+    def action_dim(self) -> int:
+        return self.sampler.flow.config.action_dim
+
+    def history_transform(self) -> Compose:
+        """The env transform this policy reads its history from."""
+        return history_transform(self.cameras, self.num_frames)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
+        device = next(self.parameters()).device.type
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=self.bf16):
+            return super().forward(tensordict, *args, **kwargs)
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+def save_policy(path: str | os.PathLike, *, history_encoder: HistoryEncoder, flow, codec: TiTokVAE,
+                action_normalizer: Normalizer, latent_normalizers: dict[str, Normalizer],
+                extra: dict | None = None) -> Path:
+    """Write a policy checkpoint directory (layout in the module docstring) atomically: built
+    under ``<path>.partial`` and renamed."""
+    import shutil
+
+    from pact_rl.modules.codec import save_codec
+    from pact_rl.modules.flow import flow_fingerprint, save_flow
+    from pact_rl.modules.history import save_history_encoder
+
+    final = Path(path)
+    partial = final.with_name(final.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    (partial / "normalizers").mkdir(parents=True)
+    save_history_encoder(partial / "history", history_encoder)
+    save_flow(partial / "flow", flow)
+    save_codec(partial / "codec", codec)
+    action_normalizer.save(partial / "normalizers" / "action.json")
+    for cam, n in latent_normalizers.items():
+        n.save(partial / "normalizers" / f"latents.{cam}.json")
+    meta = {"format": POLICY_FORMAT, "cameras": list(history_encoder.config.cameras),
+            "allocation": history_encoder.config.allocation, "variant": flow.config.variant,
+            "action_dim": flow.config.action_dim, "horizon": flow.config.horizon,
+            "codec_fingerprint": codec_fingerprint(codec), "flow_fingerprint": flow_fingerprint(flow),
+            **(extra or {})}
+    (partial / "policy.json").write_text(json.dumps(meta, indent=2) + "\n")
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(partial, final)
+    return final
+
+
+def load_policy(path: str | os.PathLike, *, steps: int = 10, bf16: bool = False,
+                generator: torch.Generator | None = None, map_location: str | torch.device = "cpu",
+                reuse_context_kv: bool = True) -> PactWAMPolicy:
+    """A :class:`PactWAMPolicy` from a checkpoint directory written by ``recipes/train_wam.py``.
+
+    Checks that the codec in the checkpoint is the one the flow was trained on (its fingerprint in
+    ``policy.json``)."""
+    root = Path(path)
+    meta_path = root / "policy.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"load_policy: {meta_path} not found; expected a checkpoint directory "
+                                "written by recipes/train_wam.py")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("format") != POLICY_FORMAT:
+        raise ValueError(f"load_policy: {meta_path} has format {meta.get('format')!r}, expected {POLICY_FORMAT!r}")
+    codec = load_codec(root / "codec", map_location=map_location)
+    if codec_fingerprint(codec) != meta["codec_fingerprint"]:
+        raise ValueError(f"load_policy: the codec in {root} has fingerprint {codec_fingerprint(codec)}, "
+                         f"the policy was trained on latents of codec {meta['codec_fingerprint']}")
+    encoder = load_history_encoder(root / "history", map_location=map_location)
+    flow = load_flow(root / "flow", map_location=map_location)
+    cams = tuple(meta["cameras"])
+    action_norm = Normalizer.load(root / "normalizers" / "action.json")
+    latent_norms = {c: Normalizer.load(root / "normalizers" / f"latents.{c}.json") for c in cams}
+    sampler = JointFlowSampler(flow, cameras=cams, action_normalizer=action_norm,
+                               latent_normalizer=latent_norms if flow.config.variant == "joint" else None,
+                               steps=steps, reuse_context_kv=reuse_context_kv, generator=generator)
+    policy = PactWAMPolicy(encoder, sampler, codec, bf16=bf16, metadata=meta)
+    return policy.to(map_location).eval()

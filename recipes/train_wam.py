@@ -1,0 +1,534 @@
+"""Train the PACT-WAM world–action model (history encoder + joint flow transformer) on a recorded dataset.
+
+TorchRL sota-implementations style: a typed config (``TrainWAMConfig``, defaults mirrored in
+``recipes/train_wam.json``), ``make_*`` builders and one ``main(cfg)`` that reads top to bottom.
+
+Data (``pact_rl.data``): the dataset's seeded train/val episode split; training windows of
+``N = history_frames(allocation)`` past frames and ``T = 16`` targets (``WindowSampler``); the
+frozen inputs come from two memory-mapped feature caches built once and keyed by the codec's
+weights — the codec encoder's patch grid (the history encoder's CPU feature backend) and the
+codec's posterior means (the visual flow targets). Actions and latents are normalized with
+mean/std ``Normalizer``s fitted on the train split (saved with every checkpoint).
+
+Model: ``HistoryEncoder`` (context h_t) + ``FlowTransformer`` trained end to end with
+``FlowMatchingLoss`` (the paper's CFM objective); the codec stays frozen. AdamW β = (0.9, 0.999),
+ε = 1e-8, weight decay 0.1, linear warm-up then cosine decay, gradient clipping, optional bf16
+autocast. Checkpoints ``<out>/checkpoints/step-XXXXXXXX/`` hold ``policy/`` (a complete
+``pact_rl.modules.actor.load_policy`` directory: weights, configs, normalizer stats and the codec
+with its fingerprint) and ``train_state.pt``; built under ``.partial`` and renamed. ``--resume``
+continues from the newest. Metrics go to a TorchRL logger (``CSVLogger`` by default) and
+``<out>/metrics.jsonl``; held-out evaluation reports the normalized action MSE of sampled chunks
+and the forecast PSNR at steps 4/8/12/16 against the recorded frames.
+
+Data-parallel training: run under ``torchrun --nproc-per-node P recipes/train_wam.py ...``; ranks
+split every global batch (``train.batch_size`` windows) and average gradients with DDP (gloo on CPU,
+NCCL on CUDA); rank 0 logs, evaluates and writes checkpoints.
+
+    MUJOCO_GL=egl python recipes/train_wam.py --root DATASET --codec CODEC_CKPT --out runs/wam \\
+        [--config recipes/train_wam.json] [--set model.variant="action_only" ...] \\
+        [--max-steps N] [--time-limit-min M] [--bf16] [--resume]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from pact_rl import training
+
+DEFAULT_CONFIG = Path(__file__).with_suffix(".json")
+
+
+# ----------------------------------------------------------------------------------------- config
+@dataclass
+class DataConfig:
+    root: str | None = None              # LeRobot v3.0 dataset directory (recorded by pact-rl collect)
+    cameras: tuple[str, ...] = ("top",)  # the views the model sees and forecasts, in this order
+    val_fraction: float = 0.1
+    split_seed: int = 0
+    cache_root: str | None = None        # feature caches (default $PACT_RL_CACHE or ~/.cache/pact_rl)
+
+
+@dataclass
+class ModelConfig:
+    preset: str = "tiny"                 # "tiny" (CPU) | "paper"
+    codec: str | None = None             # codec checkpoint (save_codec path, e.g. runs/codec/.../codec)
+    allocation: str = "8:6:2"            # history a:b:c of 4/16/64-token images, oldest -> newest
+    variant: str = "joint"               # "joint" | "visual_auxiliary" | "action_only"
+    qwen_path: str | None = None         # paper preset: local Qwen3-VL-4B directory
+    dinov3_path: str | None = None       # paper preset: local DINOv3 ViT-B/16 directory
+    history_overrides: dict = field(default_factory=dict)  # extra HistoryEncoderConfig fields
+    flow_overrides: dict = field(default_factory=dict)     # extra FlowConfig fields
+
+
+@dataclass
+class LossConfig:
+    lambda_action: float = 1.0
+    lambda_visual: float = 1.0
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 3e-4                     # paper: 1e-4 (GPU batch); tiny: scaled up for short CPU runs
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 0.1
+    warmup_steps: int = 100              # paper: 1,000 updates; tiny: ~5% of a short run
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+
+
+@dataclass
+class TrainSection:
+    batch_size: int = 32                 # global batch (split across DDP ranks)
+    max_steps: int = 2000
+    time_limit_min: float | None = None
+    bf16: bool = False
+    seed: int = 0
+    ckpt_every: int = 250
+    keep_ckpts: int = 2
+    log_every: int = 10
+    device: str = "cpu"
+    num_threads: int | None = None
+    sdpa_backend: str = "auto"           # see pact_rl.training.autocast
+    logger: str = "csv"                  # a torchrl.record.loggers backend: "csv" | "tensorboard" | "wandb" | "mlflow"
+
+
+@dataclass
+class EvalConfig:
+    every: int = 500                     # 0: only at the end
+    windows: int = 64                    # held-out windows per evaluation (evenly spaced)
+    batch_size: int = 16
+    steps: int = 10                      # Euler steps of the sampler
+    seed: int = 0
+
+
+@dataclass
+class TrainWAMConfig:
+    out: str = "runs/wam"
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: TrainSection = field(default_factory=TrainSection)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+def config_from_dict(d: dict) -> TrainWAMConfig:
+    return training.config_from_dict(TrainWAMConfig, d)
+
+
+def config_to_dict(cfg: TrainWAMConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def parse_config(argv=None) -> tuple[TrainWAMConfig, bool]:
+    """(config, resume): ``--config`` file (default the JSON beside this script), then ``--set``
+    overrides, then the plain flags."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="JSON config file")
+    p.add_argument("--root", help="dataset directory (data.root)")
+    p.add_argument("--codec", help="codec checkpoint (model.codec)")
+    p.add_argument("--out", help="run directory")
+    p.add_argument("--max-steps", type=int)
+    p.add_argument("--time-limit-min", type=float)
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None)
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, e.g. --set model.variant=action_only (repeatable)")
+    a = p.parse_args(argv)
+    d = config_to_dict(config_from_dict(json.loads(Path(a.config).read_text())))
+    for item in a.set:
+        training.apply_override(d, item)
+    for flag, (sec, name) in {"root": ("data", "root"), "codec": ("model", "codec"),
+                              "max_steps": ("train", "max_steps"),
+                              "time_limit_min": ("train", "time_limit_min"), "bf16": ("train", "bf16")}.items():
+        if getattr(a, flag) is not None:
+            d[sec][name] = getattr(a, flag)
+    if a.out is not None:
+        d["out"] = a.out
+    cfg = config_from_dict(d)
+    if cfg.data.root is None:
+        p.error("--root DATASET is required (record one with: pact-rl collect --task transfer_cube ...)")
+    if cfg.model.codec is None:
+        p.error("--codec CODEC_CHECKPOINT is required (train one with recipes/train_codec.py)")
+    return cfg, a.resume
+
+
+# --------------------------------------------------------------------------------------- builders
+class LatentWindowSource:
+    """A ``FrameSource`` joining the two caches: per frame ``("observation", "features", cam)``
+    (the codec patch grid) and ``("observation", "latents", cam)`` (posterior means), plus the
+    dataset's actions, states and instruction."""
+
+    def __init__(self, feature_cache, latent_cache, dataset, episodes=None):
+        from pact_rl.data.cache import CachedFrameSource
+
+        self.features = CachedFrameSource(feature_cache, dataset, episodes, feature_key=("observation", "features"))
+        self.latents = CachedFrameSource(latent_cache, dataset, episodes, feature_key=("observation", "latents"))
+        self.lengths = self.features.lengths
+
+    def gather(self, episode: int, frames: np.ndarray):
+        out = self.features.gather(episode, frames)
+        lat = self.latents.gather(episode, frames)
+        for cam in self.latents.cache.cameras:
+            out.set(("observation", "latents", cam), lat.get(("observation", "latents", cam)))
+        return out
+
+
+def make_models(cfg: TrainWAMConfig, codec, device: str):
+    """(HistoryEncoder, FlowTransformer) of the preset, over the codec's patch features."""
+    from pact_rl.modules.flow import FlowConfig, FlowTransformer
+    from pact_rl.modules.history import HistoryEncoder, HistoryEncoderConfig
+    from pact_rl.modules.history_features import CodecPatchFeatures
+
+    m = cfg.model
+    cams = tuple(cfg.data.cameras)
+    hist_kw = dict(cameras=cams, allocation=m.allocation, image_size=codec.config.image_size)
+    if m.preset == "tiny":
+        hcfg = HistoryEncoderConfig.tiny(**hist_kw)
+    elif m.preset == "paper":
+        if not (m.qwen_path and m.dinov3_path):
+            raise ValueError("model.preset='paper' needs model.qwen_path and model.dinov3_path (local directories)")
+        hcfg = HistoryEncoderConfig.paper(m.qwen_path, m.dinov3_path, **{**hist_kw, "image_size": 256})
+    else:
+        raise ValueError(f"model.preset: expected 'tiny' or 'paper', got {m.preset!r}")
+    if m.history_overrides:  # nested dicts (e.g. {"qwen_arch": {"text_layers": 1}}) merge into the preset's
+        base = hcfg.to_dict()
+        for k, v in m.history_overrides.items():
+            base[k] = {**base[k], **v} if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+        hcfg = HistoryEncoderConfig.from_dict(base)
+    features = CodecPatchFeatures(codec) if hcfg.features == "codec" else None
+    encoder = HistoryEncoder(hcfg, features=features)
+    fkw = dict(variant=m.variant, num_views=len(cams), latent_tokens=codec.config.latent_tokens,
+               latent_dim=codec.config.latent_dim, context_dim=encoder.context_dim, **m.flow_overrides)
+    fcfg = FlowConfig.tiny(**fkw) if m.preset == "tiny" else FlowConfig.paper(**fkw)
+    return encoder.to(device), FlowTransformer(fcfg).to(device)
+
+
+class WAM(torch.nn.Module):
+    """The trained parts as one module (what DDP wraps): batch -> loss TensorDict."""
+
+    def __init__(self, encoder, loss):
+        super().__init__()
+        self.encoder, self.loss = encoder, loss
+
+    def forward(self, td):
+        return self.loss(self.encoder(td))
+
+
+def trainable_parameters(module: torch.nn.Module) -> list[torch.nn.Parameter]:
+    seen, out = set(), []
+    for p in module.parameters():
+        if p.requires_grad and id(p) not in seen:
+            seen.add(id(p))
+            out.append(p)
+    return out
+
+
+def make_optimizer(params, cfg: OptimConfig, max_steps: int):
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}],
+                            lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, training.warmup_cosine(cfg.warmup_steps, max_steps, cfg.min_lr_ratio))
+    return opt, sched
+
+
+def model_batch(batch, cams, action_norm, latent_norms, device):
+    """WindowSampler batch -> the model's input keys (history features, instruction, normalized targets)."""
+    from tensordict import TensorDict
+
+    td = TensorDict({}, batch_size=batch.batch_size)
+    for c in cams:
+        td.set(("history", "features", c), batch.get(("history", "observation", "features", c)).float())
+        td.set(("target", "latents", c), latent_norms[c].normalize(batch.get(("target", "observation", "latents", c))))
+    td.set(("target", "action"), action_norm.normalize(batch.get(("target", "action"))))
+    td.set("language_instruction", batch.get("language_instruction"))
+    return td.to(device)
+
+
+def global_batches(sampler, batch_size: int, rank: int, world: int, seed: int, epoch: int, start: int = 0):
+    """This rank's share of every global batch of epoch ``epoch`` (the same permutation on every rank)."""
+    pairs = sampler.index.pairs
+    order = np.random.default_rng([seed, epoch]).permutation(len(pairs))
+    nb = len(pairs) // batch_size
+    for b in range(start, nb):
+        idx = order[b * batch_size:(b + 1) * batch_size][rank::world]
+        yield b, sampler.make_batch(pairs[idx])
+
+
+def make_logger(cfg: TrainWAMConfig):
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(cfg.train.logger, logger_name=str(Path(cfg.out)), experiment_name="train_wam")
+
+
+# ------------------------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm, latent_norms,
+             cfg: TrainWAMConfig) -> dict:
+    """Held-out metrics on ``eval.windows`` evenly spaced windows: ``action_mse`` (normalized units,
+    sampled chunk vs recorded actions) and, for joint models, ``psnr@h`` of the decoded forecast
+    at steps h = 4, 8, 12, 16 against the recorded frames."""
+    from pact_rl.metrics import psnr
+    from pact_rl.modules.flow import JointFlowSampler
+
+    was = encoder.training, flow.training
+    encoder.eval(), flow.eval()
+    pairs = val_sampler.index.pairs
+    pick = pairs[np.linspace(0, len(pairs) - 1, min(cfg.eval.windows, len(pairs))).round().astype(int)]
+    gen = torch.Generator(device=cfg.train.device).manual_seed(cfg.eval.seed)
+    joint = flow.config.variant == "joint"
+    sampler = JointFlowSampler(flow, cameras=cams, action_normalizer=None,
+                               latent_normalizer=None, steps=cfg.eval.steps, generator=gen)
+    se, n, ps = 0.0, 0, {h: [] for h in (4, 8, 12, 16)}
+    for i in range(0, len(pick), cfg.eval.batch_size):
+        chunk = pick[i:i + cfg.eval.batch_size]
+        td = model_batch(val_sampler.make_batch(chunk), cams, action_norm, latent_norms, cfg.train.device)
+        with training.autocast(cfg.train.device, cfg.train.bf16, cfg.train.sdpa_backend):
+            out = sampler(encoder(td))
+        se += float((out.get(("vla_action", "chunk")).float() - td.get(("target", "action"))).pow(2).sum())
+        n += td.get(("target", "action")).numel()
+        if not joint:
+            continue
+        for c in cams:
+            z = latent_norms[c].denormalize(out.get(("forecast", "latents", c)).float())  # [b, T, K, d]
+            for j, (e, t) in enumerate(chunk):
+                truth = frames_source.gather(int(e), np.arange(t + 1, t + 17)).get(("observation", "image", c))
+                pred = codec.decode(z[j].to(next(codec.parameters()).device)).cpu()  # [T, 3, S, S]
+                for h in ps:
+                    ps[h].append(float(psnr(pred[h - 1:h], truth[h - 1:h].float() / 255.0)[0]))
+    encoder.train(was[0]), flow.train(was[1])
+    res = {"action_mse": se / max(1, n), "windows": int(len(pick))}
+    if joint:
+        res.update({f"psnr@{h}": float(np.mean(v)) for h, v in ps.items()})
+    return res
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+def save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch, batch_pos,
+                    dataset_info: dict) -> Path:
+    from pact_rl.modules.actor import save_policy
+
+    def write(partial: Path) -> None:
+        save_policy(partial / "policy", history_encoder=encoder, flow=flow, codec=codec,
+                    action_normalizer=action_norm, latent_normalizers=latent_norms,
+                    extra={"dataset": dataset_info, "step": step, "train_config": config_to_dict(cfg)})
+        torch.save({"step": step, "epoch": epoch, "batch_pos": batch_pos, "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "torch_rng": torch.get_rng_state(),
+                    "numpy_rng": np.random.get_state()}, partial / "train_state.pt")
+
+    return training.commit_checkpoint(cfg.out, step, write, cfg.train.keep_ckpts)
+
+
+def load_checkpoint(path: Path, encoder, flow, opt, sched):
+    from pact_rl.modules.flow import load_flow
+    from pact_rl.modules.history import load_history_encoder
+
+    encoder.load_state_dict(load_history_encoder(path / "policy" / "history").state_dict())
+    flow.load_state_dict(load_flow(path / "policy" / "flow").state_dict())
+    state = torch.load(path / "train_state.pt", weights_only=False)
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    torch.set_rng_state(state["torch_rng"])
+    np.random.set_state(state["numpy_rng"])
+    return int(state["step"]), int(state["epoch"]), int(state["batch_pos"])
+
+
+# ------------------------------------------------------------------------------------------- main
+def _distributed() -> tuple[int, int]:
+    """(rank, world size); initializes the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() and os.environ.get("PACT_RL_DDP_BACKEND") != "gloo"
+                                else "gloo")
+    return (dist.get_rank(), dist.get_world_size()) if world > 1 else (0, 1)
+
+
+def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
+    """Train; returns {"step", "train": last logged terms, "eval": last evaluation, "checkpoint",
+    "windows_per_s", "codec_fingerprint"}."""
+    from tqdm import tqdm
+
+    from pact_rl.data.cache import FeatureCache
+    from pact_rl.data.lerobot import open_dataset
+    from pact_rl.data.normalizers import Normalizer
+    from pact_rl.data.split import split_episodes
+    from pact_rl.data.windows import DecodedFrameSource, WindowSampler, WindowSpec
+    from pact_rl.modules.codec import codec_fingerprint, load_codec, open_latent_cache
+    from pact_rl.modules.flow import FlowMatchingLoss
+    from pact_rl.modules.history_config import parse_allocation
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    rank, world = _distributed()
+    if cfg.train.num_threads:
+        torch.set_num_threads(cfg.train.num_threads)
+    if cfg.train.batch_size % world:
+        raise ValueError(f"train.batch_size: expected a multiple of the {world} DDP ranks, got {cfg.train.batch_size}")
+    torch.manual_seed(cfg.train.seed)
+    np.random.seed(cfg.train.seed)
+    out = Path(cfg.out)
+    device = cfg.train.device
+    cams = tuple(cfg.data.cameras)
+
+    # data: split, frozen caches (rank 0 builds them, the others wait and open), normalizers
+    ds = open_dataset(cfg.data.root)
+    missing = [c for c in cams if c not in ds.cameras]
+    if missing:
+        raise ValueError(f"data.cameras: {missing} are not cameras of {cfg.data.root} (it has {ds.cameras})")
+    split = split_episodes(ds.root, val_fraction=cfg.data.val_fraction, seed=cfg.data.split_seed)
+    codec = load_codec(cfg.model.codec, map_location=device)
+    codec.requires_grad_(False).eval()
+    fp = codec_fingerprint(codec)
+    encoder, flow = make_models(cfg, codec, device)
+    def open_caches():
+        feats = FeatureCache.open_or_build(
+            ds, encoder.features, config=encoder.features.cache_config(), name="codec-grid",
+            cache_root=cfg.data.cache_root, cameras=cams, device=device, dtype=torch.bfloat16,
+            progress=rank == 0)
+        lats = open_latent_cache(ds, codec, cameras=cams, cache_root=cfg.data.cache_root, progress=rank == 0)
+        return feats, lats
+
+    if rank == 0:  # rank 0 builds the caches once; the other ranks open them after the barrier
+        feature_cache, latent_cache = open_caches()
+    if world > 1:
+        dist.barrier()
+        if rank != 0:
+            feature_cache, latent_cache = open_caches()
+    a, b, c = parse_allocation(cfg.model.allocation)
+    spec = WindowSpec(history=a + b + c, stride=1, horizon=flow.config.horizon)
+    source = LatentWindowSource(feature_cache, latent_cache, ds)
+    train_sampler = WindowSampler(source, spec, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
+                                  episodes=split.train, drop_last=True)
+    val_sampler = WindowSampler(source, spec, batch_size=cfg.eval.batch_size, shuffle=False,
+                                episodes=split.val) if split.val else None
+    action_norm = Normalizer().fit_from_source(source, "action", split.train)
+    latent_norms = {c: Normalizer().fit_from_source(source, ("observation", "latents", c), split.train) for c in cams}
+    frames_source = DecodedFrameSource(ds, split.val) if split.val else None
+    dataset_info = {"root": str(Path(ds.root).resolve()), "episodes": ds.num_episodes,
+                    "train_episodes": len(split.train), "val_episodes": len(split.val),
+                    "codec_fingerprint": fp}
+
+    loss_module = FlowMatchingLoss(flow, cameras=cams if flow.config.variant != "action_only" else None,
+                                   lambda_action=cfg.loss.lambda_action, lambda_visual=cfg.loss.lambda_visual)
+    wam = WAM(encoder, loss_module)
+    params = trainable_parameters(wam)
+    opt, sched = make_optimizer(params, cfg.optim, cfg.train.max_steps)
+    step, epoch, batch_pos = 0, 0, 0
+    if resume:
+        ckpt = training.latest_checkpoint(out)
+        if ckpt is None:
+            raise FileNotFoundError(f"--resume: no checkpoint under {training.checkpoint_dir(out)}")
+        step, epoch, batch_pos = load_checkpoint(ckpt, encoder, flow, opt, sched)
+        if rank == 0:
+            print(f"resumed from {ckpt} at step {step}")
+    elif training.latest_checkpoint(out) is not None:
+        raise FileExistsError(f"{training.checkpoint_dir(out)} holds checkpoints of an earlier run; pass "
+                              "--resume to continue it, or another --out")
+    model = torch.nn.parallel.DistributedDataParallel(wam, find_unused_parameters=True) if world > 1 else wam
+
+    logger = None
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
+        logger = make_logger(cfg)
+        n_params = sum(p.numel() for p in params)
+        print(f"dataset {ds.root}: {len(train_sampler.index)} train windows ({len(split.train)} episodes), "
+              f"{len(val_sampler.index) if val_sampler else 0} held-out; cameras {list(cams)}; history "
+              f"{cfg.model.allocation} (N={spec.history}); variant {flow.config.variant}; "
+              f"{n_params / 1e6:.2f} M trainable params; codec {fp}; {world} rank(s)")
+    metrics_log = out / "metrics.jsonl"
+    t0 = time.perf_counter()
+    deadline = t0 + 60 * cfg.train.time_limit_min if cfg.train.time_limit_min else math.inf
+    terms, evals, ckpt, seen = {}, {}, None, 0
+    t_log, seen_log = t0, 0
+    wam.train()
+    bar = tqdm(total=cfg.train.max_steps, initial=step, desc="train wam", unit="step", disable=rank != 0)
+    stop = False
+    while not stop:
+        for batch_pos, batch in global_batches(train_sampler, cfg.train.batch_size, rank, world,
+                                               cfg.train.seed, epoch, batch_pos):
+            td = model_batch(batch, cams, action_norm, latent_norms, device)
+            with training.autocast(device, cfg.train.bf16, cfg.train.sdpa_backend):
+                losses = model(td)
+            loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = float(torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip))
+            opt.step()
+            sched.step()
+            step += 1
+            seen += len(td) * world
+            bar.update(1)
+            if rank == 0 and (step % cfg.train.log_every == 0 or step == cfg.train.max_steps):
+                now = time.perf_counter()
+                wps, t_log, seen_log = (seen - seen_log) / max(1e-9, now - t_log), now, seen
+                terms = {k: float(v.detach()) for k, v in losses.items()}
+                terms.update(loss=float(loss), grad_norm=gnorm, lr=sched.get_last_lr()[0], windows_per_s=wps)
+                bar.set_postfix(loss=f"{terms['loss']:.4f}", win_s=f"{wps:.1f}")
+                for k, v in terms.items():
+                    logger.log_scalar(f"train/{k}", v, step=step)
+                with metrics_log.open("a") as f:
+                    f.write(json.dumps({"step": step, "train": terms}) + "\n")
+            stop = step >= cfg.train.max_steps or time.perf_counter() >= deadline
+            if world > 1:  # every rank stops at the same step
+                flag = torch.tensor([float(stop)])
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                stop = bool(flag.item())
+            if rank == 0 and cfg.train.ckpt_every and step % cfg.train.ckpt_every == 0 and not stop:
+                ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched,
+                                       step, epoch, batch_pos + 1, dataset_info)
+            if rank == 0 and val_sampler and cfg.eval.every and step % cfg.eval.every == 0 and not stop:
+                evals = evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm,
+                                 latent_norms, cfg)
+                bar.write(f"step {step}: " + " ".join(f"{k} {v:.4f}" for k, v in evals.items()))
+                for k, v in evals.items():
+                    logger.log_scalar(f"eval/{k}", v, step=step)
+                with metrics_log.open("a") as f:
+                    f.write(json.dumps({"step": step, "eval": evals}) + "\n")
+            if stop:
+                break
+        else:
+            epoch, batch_pos = epoch + 1, 0
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    result = {"step": step, "train": terms, "eval": {}, "checkpoint": None,
+              "windows_per_s": seen / max(1e-9, elapsed), "codec_fingerprint": fp, "elapsed_s": elapsed}
+    if rank == 0:
+        ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch,
+                               batch_pos + 1, dataset_info)
+        if val_sampler:
+            evals = evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm, latent_norms, cfg)
+            print(f"final step {step}: " + " ".join(f"{k} {v:.4f}" for k, v in evals.items()))
+            for k, v in evals.items():
+                logger.log_scalar(f"eval/{k}", v, step=step)
+            with metrics_log.open("a") as f:
+                f.write(json.dumps({"step": step, "eval": evals}) + "\n")
+        print(f"checkpoint {ckpt} ({elapsed / 60:.1f} min, {result['windows_per_s']:.2f} windows/s)")
+        result.update(eval=evals, checkpoint=str(ckpt))
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return result
+
+
+def cli(argv=None) -> dict:
+    cfg, resume = parse_config(argv)
+    return main(cfg, resume=resume)
+
+
+if __name__ == "__main__":
+    cli()
