@@ -112,7 +112,7 @@ class PactWAMPolicy(TensorDictSequential):
         if not isinstance(sampler, JointFlowSampler):
             raise TypeError(f"sampler: expected a JointFlowSampler, got {type(sampler).__name__}")
         cams = tuple(history_encoder.config.cameras)
-        if tuple(sampler.cameras) != cams:
+        if sampler.flow.config.has_visual and tuple(sampler.cameras) != cams:
             raise ValueError(f"sampler.cameras: expected the history encoder's cameras {list(cams)}, "
                              f"got {list(sampler.cameras)}")
         flow_cfg = sampler.flow.config
@@ -225,7 +225,8 @@ def load_policy(path: str | os.PathLike, *, steps: int = 10, bf16: bool = False,
     cams = tuple(meta["cameras"])
     action_norm = Normalizer.load(root / "normalizers" / "action.json")
     latent_norms = {c: Normalizer.load(root / "normalizers" / f"latents.{c}.json") for c in cams}
-    sampler = JointFlowSampler(flow, cameras=cams, action_normalizer=action_norm,
+    # visual_auxiliary / action_only models generate actions only at inference
+    sampler = JointFlowSampler(flow, cameras=cams if flow.config.has_visual else None, action_normalizer=action_norm,
                                latent_normalizer=latent_norms if flow.config.variant == "joint" else None,
                                steps=steps, reuse_context_kv=reuse_context_kv, generator=generator)
     policy = PactWAMPolicy(encoder, sampler, codec, bf16=bf16, metadata=meta)

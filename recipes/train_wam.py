@@ -292,7 +292,7 @@ def evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm
     pick = pairs[np.linspace(0, len(pairs) - 1, min(cfg.eval.windows, len(pairs))).round().astype(int)]
     gen = torch.Generator(device=cfg.train.device).manual_seed(cfg.eval.seed)
     joint = flow.config.variant == "joint"
-    sampler = JointFlowSampler(flow, cameras=cams, action_normalizer=None,
+    sampler = JointFlowSampler(flow, cameras=cams if flow.config.has_visual else None, action_normalizer=None,
                                latent_normalizer=None, steps=cfg.eval.steps, generator=gen)
     se, n, ps = 0.0, 0, {h: [] for h in (4, 8, 12, 16)}
     for i in range(0, len(pick), cfg.eval.batch_size):
@@ -438,7 +438,9 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
     elif training.latest_checkpoint(out) is not None:
         raise FileExistsError(f"{training.checkpoint_dir(out)} holds checkpoints of an earlier run; pass "
                               "--resume to continue it, or another --out")
-    model = torch.nn.parallel.DistributedDataParallel(wam, find_unused_parameters=True) if world > 1 else wam
+    # static_graph: the loss module reaches the flow weights through TorchRL's functional parameter
+    # container as well as the module, which plain DDP counts twice ("mark a variable ready only once")
+    model = torch.nn.parallel.DistributedDataParallel(wam, static_graph=True) if world > 1 else wam
 
     logger = None
     if rank == 0:
@@ -477,7 +479,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
                 now = time.perf_counter()
                 wps, t_log, seen_log = (seen - seen_log) / max(1e-9, now - t_log), now, seen
                 terms = {k: float(v.detach()) for k, v in losses.items()}
-                terms.update(loss=float(loss), grad_norm=gnorm, lr=sched.get_last_lr()[0], windows_per_s=wps)
+                terms.update(loss=float(loss.detach()), grad_norm=gnorm, lr=sched.get_last_lr()[0], windows_per_s=wps)
                 bar.set_postfix(loss=f"{terms['loss']:.4f}", win_s=f"{wps:.1f}")
                 for k, v in terms.items():
                     logger.log_scalar(f"train/{k}", v, step=step)
@@ -519,7 +521,15 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
                 f.write(json.dumps({"step": step, "eval": evals}) + "\n")
         print(f"checkpoint {ckpt} ({elapsed / 60:.1f} min, {result['windows_per_s']:.2f} windows/s)")
         result.update(eval=evals, checkpoint=str(ckpt))
-    if world > 1:
+    if world > 1:  # DDP keeps replicas identical; check it (a cheap all-reduce of a weight checksum)
+        local = torch.stack([sum(p.detach().double().sum() for p in params), torch.tensor(float(rank == 0))])
+        ref = local.clone()
+        dist.broadcast(ref, src=0)
+        same = torch.tensor([float(torch.equal(local[0], ref[0]))])
+        dist.all_reduce(same, op=dist.ReduceOp.MIN)
+        result["ranks_in_sync"] = bool(same.item())
+        if rank == 0:
+            print(f"DDP: replicas {'in sync' if result['ranks_in_sync'] else 'DIVERGED'} across {world} ranks")
         dist.barrier()
         dist.destroy_process_group()
     return result

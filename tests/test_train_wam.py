@@ -138,5 +138,5 @@ def test_ddp_two_processes(setup, tmp_path):
            str(RECIPES / "train_wam.py"), *_args(setup, out, "--max-steps", "2")]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "2 rank(s)" in proc.stdout
+    assert "2 rank(s)" in proc.stdout and "DDP: replicas in sync across 2 ranks" in proc.stdout
     assert (out / "checkpoints" / "step-00000002" / "policy" / "policy.json").exists()
