@@ -8,6 +8,8 @@ Subcommands:
 * ``collect`` — record scripted-expert demonstrations as a LeRobot v3.0 dataset;
 * ``dataset info ROOT`` — episodes, frames, fps, cameras, tasks and feature shapes of a dataset;
 * ``tasks`` — the registered tasks, variants, cameras and action modes;
+* ``evaluate`` — closed-loop evaluation of a proposer under PR / full / Fixed-12 / Fixed-6 on fixed
+  seeds; writes ``eval_info.json`` (``pact_rl.collectors.evaluate``);
 * ``diagnose-review PROPOSALS_DIR`` — FA/FR of a reviewer on saved, replay-labelled proposals per
   reviewer-input condition (``pact_rl.collectors.diagnostics``).
 
@@ -129,6 +131,53 @@ def cmd_tasks(args) -> int:
     return 0
 
 
+def _option(raw: str) -> tuple[str, object]:
+    key, sep, value = raw.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {raw!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def cmd_evaluate(args) -> int:
+    from pact_rl.collectors.evaluate import EvalConfig, evaluate
+
+    proposer_options = dict(args.proposer_option or [])
+    if args.proposer == "scripted":
+        proposer_options = {"noise": args.noise, "bad_prob": args.bad_prob,
+                            "bad_scale": args.bad_scale, **proposer_options}
+    reviewer_options = {}
+    if args.reviewer == "vlm":
+        reviewer_options = {"base_url": args.base_url, "model": args.model,
+                            "api_key_env": args.api_key_env or None}
+    try:
+        cfg = EvalConfig(task=args.task, protocol=args.protocol, proposer=args.proposer,
+                         proposer_options=proposer_options, reviewer=args.reviewer,
+                         reviewer_options=reviewer_options, episodes=args.episodes, seed=args.seed,
+                         workers=args.workers, out=args.out, record=args.record,
+                         max_steps=args.max_steps, variant=args.variant, cameras=tuple(args.cameras),
+                         image_size=args.image_size, action_mode=args.action_mode,
+                         inputs=args.inputs, max_resamples=args.max_resamples,
+                         deadline_s=args.deadline_s, progress=not args.quiet)
+        info = evaluate(cfg)
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"pact-rl evaluate: error: {e}") from None
+    a = info["aggregate"]
+    lo, hi = a["wilson_95"]
+    print(f"task={args.task} protocol={args.protocol} episodes={a['episodes']} seeds={info['seeds'][0]}.."
+          f"{info['seeds'][-1]}")
+    print(f"success {a['successes']}/{a['episodes']} = {a['success_rate']:.1%}  95% Wilson [{lo:.1%}, {hi:.1%}]")
+    mah = a["mean_approved_horizon"]
+    ppd = a["proposals_per_decision"]
+    print(f"decisions={a['decisions']} mean approved horizon="
+          f"{'-' if mah is None else f'{mah:.2f}'} proposals/decision={'-' if ppd is None else f'{ppd:.2f}'}")
+    print(f"terminations: {a['terminations']}  technical faults: {a['technical_faults']}")
+    print(f"wrote {Path(args.out) / 'eval_info.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pact-rl", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -157,6 +206,38 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("root")
     q.add_argument("--json", action="store_true", help="print JSON")
     q.set_defaults(func=cmd_dataset_info)
+
+    from pact_rl.collectors.proposers import PROPOSERS
+    from pact_rl.envs import CAMERAS
+
+    p = sub.add_parser("evaluate", help="closed-loop evaluation (PR / full / fixed12 / fixed6); "
+                                        "writes eval_info.json")
+    _env_args(p, cameras=False)
+    p.add_argument("--protocol", required=True, choices=("pr", "full", "fixed12", "fixed6"))
+    p.add_argument("--proposer", default="scripted", choices=sorted(PROPOSERS),
+                   help="a registered proposer (pact_rl.collectors.proposers.register_proposer)")
+    p.add_argument("--proposer-option", type=_option, action="append", metavar="KEY=VALUE",
+                   help="extra proposer factory argument (JSON value), repeatable")
+    p.add_argument("--noise", type=float, default=0.02, help="scripted: Gaussian noise std")
+    p.add_argument("--bad-prob", type=float, default=0.0, help="scripted: bad-proposal probability")
+    p.add_argument("--bad-scale", type=float, default=0.3, help="scripted: bad-proposal offset std")
+    p.add_argument("--reviewer", default="none", choices=("replay", "vlm", "none"))
+    p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root")
+    p.add_argument("--model", default=None, help="vlm: model name")
+    p.add_argument("--api-key-env", default="OPENAI_API_KEY",
+                   help="vlm: environment variable with the API key ('' for none)")
+    p.add_argument("--inputs", default="previews", choices=("previews", "current_only", "copied_current"))
+    p.add_argument("--max-resamples", type=int, default=3)
+    p.add_argument("--deadline-s", type=float, default=30.0)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--cameras", nargs="+", default=["top"], choices=CAMERAS)
+    p.add_argument("--image-size", type=int, default=96)
+    p.add_argument("--max-steps", type=int, default=400)
+    p.add_argument("--out", required=True, help="output directory (eval_info.json, recordings/)")
+    p.add_argument("--record", action="store_true", help="a rerun .rrd per episode")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("tasks", help="list the registered tasks and their options")
     p.set_defaults(func=cmd_tasks)

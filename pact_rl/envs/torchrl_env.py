@@ -115,7 +115,15 @@ class BimanualEnv(EnvBase):
                           "step": torch.tensor([self.dm_env._step_count], dtype=torch.int64)}
         return TensorDict(out, batch_size=[], device=self.device)
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None = None, *, seed: int | None = None,
+               **kwargs) -> TensorDictBase:
+        """``seed``: reset into the first episode of env seed ``seed`` (``set_seed(seed)``, then
+        reset: the episode ``make_env(..., seed=seed).reset()`` gives). Batched envs pass it per
+        worker: ``env.reset(list_of_kwargs=[{"seed": s0}, {"seed": s1}, ...])``."""
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
+            self._set_seed(int(seed))
         ts = self.dm_env.reset()
         out = self._read(ts.observation)
         out.update(self.full_done_spec.zero())

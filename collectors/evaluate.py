@@ -1,0 +1,536 @@
+"""Closed-loop evaluation: N episodes per task on fixed seeds, under one execution protocol.
+
+:func:`evaluate` runs ``episodes`` episodes of ``task`` with an executor of
+:mod:`pact_rl.collectors.execution` (``"pr"``, ``"full"``, ``"fixed12"``, ``"fixed6"``) over
+``workers`` env workers (``ParallelEnv`` when ``workers > 1``), and writes
+``<out>/eval_info.json`` (atomically).
+
+*Seeds.* Episode ``i`` runs on env seed ``seed + i`` — the episode ``make_env(task,
+seed=seed + i).reset()`` gives, the same one ``pact-rl experts --seed`` runs — whichever worker
+runs it and whatever the protocol: comparisons across protocols are matched episode by episode.
+A free worker takes the next episode; each worker is reset into its episode through
+``env.reset(list_of_kwargs=[{"seed": ...}])``.
+
+*Policy.* The executor runs in this process over the batch of running episodes (a batched world
+model samples them together); a worker whose queue is empty stops stepping (TorchRL's partial
+steps) and drops out of the policy's batch.
+
+*Faults.* Every technical fault is counted: faulted proposals (review timeouts, transport errors,
+invalid answers, proposer exceptions) in each decision's ``faults`` and in ``technical_faults``;
+an episode whose last proposal faulted ends with ``termination = "exception"`` and its
+``exception`` set. An exception escaping the policy or an env step fails the episodes then
+running (``exception`` = ``"<where>: <type>: <message>"``), counts in ``technical_faults`` and
+``loop_faults``, and the run goes on (the batched env is rebuilt after an env failure).
+
+``eval_info.json``::
+
+    {"config": {...}, "seeds": [...], "wall_s": ...,
+     "aggregate": {"episodes", "successes", "success_rate", "wilson_95": [lo, hi],
+                   "terminations": {"success", "timeout", "retry_exhausted", "exception",
+                                    "diverged"},
+                   "retry_exhausted", "exception_terminations", "technical_faults", "loop_faults",
+                   "decisions", "mean_approved_horizon" (mean k over decisions with k > 0),
+                   "proposals_per_decision", "mean_steps",
+                   "latency_s": {"proposal": {"n", "mean", "p50", "p90", "p99"}, "review": {...},
+                                 "decision": {...}}},
+     "episodes": [{"index", "seed", "episode_seed", "instruction", "success", "steps",
+                   "max_stage", "aborted", "diverged", "exception", "termination",
+                   "recording", "decisions": [Decision.to_json(), ...]}, ...]}
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import step_mdp
+
+from pact_rl.collectors.execution import make_batched_env, make_executor
+from pact_rl.collectors.planner import PROTOCOLS
+from pact_rl.collectors.proposers import PROPOSERS, make_proposer
+from pact_rl.envs.base import ACTION_MODES, CAMERAS, INSTRUCTION_SETS, VARIANTS, check_choice
+from pact_rl.envs.experts.evaluate import wilson_interval
+
+__all__ = ["EvalConfig", "REVIEWERS", "register_reviewer", "make_reviewer", "evaluate",
+           "episode_seeds", "summarize", "percentiles", "write_json_atomic"]
+
+TERMINATIONS = ("success", "timeout", "retry_exhausted", "exception", "diverged")
+
+
+# ------------------------------------------------------------------------------ reviewers
+def _replay_reviewer(**options):
+    from pact_rl.modules.reviewers import ReplayReviewer
+
+    return ReplayReviewer(**options)
+
+
+def _vlm_reviewer(*, base_url: str | None = None, model: str | None = None,
+                  api_key_env: str | None = "OPENAI_API_KEY", **options):
+    from pact_rl.modules.reviewers import VLMReviewer
+
+    if not base_url or not model:
+        raise ValueError(f"reviewer 'vlm' needs base_url and model (--base-url, --model), got "
+                         f"base_url={base_url!r}, model={model!r}")
+    return VLMReviewer(base_url, model, api_key_env=api_key_env, **options)
+
+
+REVIEWERS: dict[str, Callable] = {"replay": _replay_reviewer, "vlm": _vlm_reviewer}
+PRIVILEGED_REVIEWERS = {"replay"}
+
+
+def register_reviewer(name: str, factory: Callable, *, privileged: bool = False) -> None:
+    """Register ``factory(**options) -> Reviewer`` under ``name``; ``privileged`` reviewers get
+    the simulator facts (``ReviewRequest.privileged``)."""
+    if name == "none":
+        raise ValueError("reviewer name 'none' is reserved (no reviewer)")
+    REVIEWERS[name] = factory
+    if privileged:
+        PRIVILEGED_REVIEWERS.add(name)
+
+
+def make_reviewer(name: str, **options):
+    if name not in REVIEWERS:
+        raise ValueError(f"reviewer must be one of {sorted(REVIEWERS) + ['none']}, got {name!r}")
+    return REVIEWERS[name](**options)
+
+
+# ------------------------------------------------------------------------------ config
+@dataclass
+class EvalConfig:
+    """Everything :func:`evaluate` needs; fields are its keyword arguments (validated here, before
+    any env or episode starts).
+
+    ``proposer`` is a registered name (``PROPOSERS``), a proposer module, or a factory called as
+    ``factory(task=..., variant=..., cameras=..., image_size=..., action_mode=...,
+    instructions=..., max_steps=..., seed=..., **proposer_options)``. ``reviewer`` is a
+    registered name (``REVIEWERS``), ``"none"``/``None`` (fixed protocols), or a
+    :class:`~pact_rl.collectors.review.Reviewer`. ``privileged``: give the reviewer the simulator
+    facts (``None``: exactly for the registered privileged reviewers, i.e. ``"replay"``).
+    """
+
+    task: str
+    protocol: str
+    proposer: Any = "scripted"
+    proposer_options: dict = field(default_factory=dict)
+    reviewer: Any = None
+    reviewer_options: dict = field(default_factory=dict)
+    episodes: int = 10
+    seed: int = 0
+    workers: int = 1
+    out: str | None = None
+    record: bool = False
+    max_steps: int = 400
+    variant: str = "clean"
+    cameras: tuple = ("top",)
+    image_size: int = 96
+    action_mode: str = "joint"
+    instructions: str = "train"
+    inputs: str = "previews"
+    max_resamples: int = 3
+    deadline_s: float = 30.0
+    privileged: bool | None = None
+    progress: bool = True
+
+    def __post_init__(self):
+        from pact_rl.collectors.review import INPUT_CONDITIONS
+        from pact_rl.envs import TASKS
+
+        check_choice("task", self.task, TASKS)
+        check_choice("protocol", self.protocol, PROTOCOLS)
+        check_choice("variant", self.variant, VARIANTS)
+        check_choice("action_mode", self.action_mode, ACTION_MODES)
+        check_choice("instructions", self.instructions, INSTRUCTION_SETS)
+        check_choice("inputs", self.inputs, INPUT_CONDITIONS)
+        self.cameras = (self.cameras,) if isinstance(self.cameras, str) else tuple(self.cameras)
+        if not self.cameras:
+            raise ValueError("cameras: expected at least one camera (the reviewer and the previews "
+                             "need one), got ()")
+        for cam in self.cameras:
+            check_choice("camera", cam, CAMERAS)
+        for name, lo in (("episodes", 1), ("workers", 1), ("max_steps", 1), ("seed", 0),
+                         ("image_size", 8), ("max_resamples", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
+        if isinstance(self.deadline_s, bool) or not isinstance(self.deadline_s, (int, float)) \
+                or not self.deadline_s > 0:
+            raise ValueError(f"deadline_s: expected a positive number of seconds, got {self.deadline_s!r}")
+        if self.reviewer == "none":
+            self.reviewer = None
+        if self.protocol == "pr" and self.reviewer is None:
+            raise ValueError("reviewer: protocol 'pr' needs a reviewer ('replay', 'vlm' or a "
+                             "Reviewer), got none")
+        if self.protocol != "pr" and self.reviewer is not None:
+            raise ValueError(f"reviewer: protocol {self.protocol!r} executes a fixed prefix without "
+                             f"review; got reviewer {self.reviewer!r} (use 'none' or protocol 'pr')")
+        if isinstance(self.reviewer, str) and self.reviewer not in REVIEWERS:
+            raise ValueError(f"reviewer must be one of {sorted(REVIEWERS) + ['none']}, got {self.reviewer!r}")
+        if isinstance(self.proposer, str) and self.proposer not in PROPOSERS:
+            raise ValueError(f"proposer must be one of {sorted(PROPOSERS)}, got {self.proposer!r}")
+        if not isinstance(self.proposer, (str, TensorDictModuleBase)) and not callable(self.proposer):
+            raise TypeError(f"proposer: expected a registered name, a proposer module or a factory, "
+                            f"got {type(self.proposer).__name__}")
+        for name in ("proposer_options", "reviewer_options"):
+            if not isinstance(getattr(self, name), dict):
+                raise TypeError(f"{name}: expected a dict, got {type(getattr(self, name)).__name__}")
+
+    @property
+    def env_config(self) -> dict:
+        return dict(task=self.task, variant=self.variant, cameras=self.cameras,
+                    image_size=self.image_size, action_mode=self.action_mode,
+                    instructions=self.instructions, max_steps=self.max_steps)
+
+    def to_json(self) -> dict:
+        """The config as JSON (objects passed as proposer / reviewer appear as their type name)."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("proposer", "reviewer") and not (v is None or isinstance(v, str)):
+                v = getattr(v, "__name__", type(v).__name__)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """Env seeds of the episodes: episode ``i`` runs on ``seed + i`` (every protocol alike)."""
+    return [seed + i for i in range(episodes)]
+
+
+# ------------------------------------------------------------------------------ statistics
+def percentiles(values) -> dict:
+    v = np.asarray(list(values), dtype=np.float64)
+    if v.size == 0:
+        return {"n": 0, "mean": None, "p50": None, "p90": None, "p99": None}
+    p50, p90, p99 = np.percentile(v, [50, 90, 99])
+    return {"n": int(v.size), "mean": float(v.mean()), "p50": float(p50), "p90": float(p90),
+            "p99": float(p99)}
+
+
+def summarize(episodes: list[dict], *, loop_faults: int = 0) -> dict:
+    """Aggregates of per-episode records (see the module docstring)."""
+    n = len(episodes)
+    successes = sum(bool(e["success"]) for e in episodes)
+    decisions = [d for e in episodes for d in e["decisions"]]
+    attempts = [a for d in decisions for a in d.get("attempts", [])]
+    terms = collections.Counter(e["termination"] for e in episodes)
+    approved = [d["k"] for d in decisions if d["k"] > 0]
+    reviewed = [a["review_latency_s"] for a in attempts if any(s is not None for s in a["statuses"].values())
+                or a["review_latency_s"] > 0]
+    lo, hi = wilson_interval(successes, n)
+    return {
+        "episodes": n,
+        "successes": successes,
+        "success_rate": successes / n if n else 0.0,
+        "wilson_95": [lo, hi],
+        "terminations": {t: terms.get(t, 0) for t in TERMINATIONS},
+        "retry_exhausted": terms.get("retry_exhausted", 0),
+        "exception_terminations": terms.get("exception", 0),
+        "technical_faults": sum(d["faults"] for d in decisions) + loop_faults,
+        "loop_faults": loop_faults,
+        "decisions": len(decisions),
+        "mean_approved_horizon": float(np.mean(approved)) if approved else None,
+        "proposals_per_decision": float(np.mean([d["proposals"] for d in decisions])) if decisions else None,
+        "mean_steps": float(np.mean([e["steps"] for e in episodes])) if n else None,
+        "latency_s": {
+            "proposal": percentiles(a["proposal_latency_s"] for a in attempts),
+            "review": percentiles(reviewed),
+            "decision": percentiles(d["proposal_latency_s"] + d["review_latency_s"] for d in decisions),
+        },
+    }
+
+
+def write_json_atomic(path: Path, payload: dict) -> None:
+    """Write ``payload`` as JSON to ``path`` through a temporary file and ``os.replace``: a reader
+    sees the old file or the complete new one, never a partial one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2, default=_json_default)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, (np.ndarray, torch.Tensor)):
+        return o.tolist()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+
+
+# ------------------------------------------------------------------------------ episodes
+class _Episode:
+    """Book-keeping of one running episode."""
+
+    def __init__(self, index: int, seed: int, recorder=None):
+        self.index, self.seed = index, seed
+        self.episode_seed = None
+        self.instruction = None
+        self.steps = 0
+        self.max_stage = 0
+        self.decisions: list[dict] = []
+        self.recorder = recorder
+        self.recording = None
+
+    def finish(self, *, success: bool, aborted: bool, diverged: bool, truncated: bool,
+               exception: str | None) -> dict:
+        if exception is not None:
+            termination = "exception"
+        elif success:
+            termination = "success"
+        elif aborted:
+            termination = "retry_exhausted"
+        elif diverged:
+            termination = "diverged"
+        else:
+            termination = "timeout" if truncated else "diverged"
+        return dict(index=self.index, seed=self.seed, episode_seed=self.episode_seed,
+                    instruction=self.instruction, success=bool(success) and exception is None,
+                    steps=self.steps, max_stage=self.max_stage, aborted=bool(aborted),
+                    diverged=bool(diverged), exception=exception, termination=termination,
+                    recording=self.recording, decisions=self.decisions)
+
+
+def _build_proposer(cfg: EvalConfig):
+    if isinstance(cfg.proposer, TensorDictModuleBase):
+        return cfg.proposer
+    opts = {"seed": cfg.seed, **cfg.proposer_options}
+    if isinstance(cfg.proposer, str):
+        return make_proposer(cfg.proposer, **cfg.env_config, **opts)
+    proposer = cfg.proposer(**cfg.env_config, **opts)
+    if not isinstance(proposer, TensorDictModuleBase):
+        raise TypeError(f"proposer factory returned {type(proposer).__name__}, expected a "
+                        "TensorDictModuleBase")
+    return proposer
+
+
+def _build_reviewer(cfg: EvalConfig):
+    from pact_rl.collectors.review import Reviewer
+
+    if cfg.reviewer is None:
+        return None, False
+    if isinstance(cfg.reviewer, str):
+        reviewer = make_reviewer(cfg.reviewer, **cfg.reviewer_options)
+        privileged = cfg.reviewer in PRIVILEGED_REVIEWERS
+    else:
+        reviewer = cfg.reviewer
+        privileged = type(reviewer).__name__ == "ReplayReviewer"
+    if not isinstance(reviewer, Reviewer):
+        raise TypeError(f"reviewer: expected a pact_rl.collectors.review.Reviewer, got "
+                        f"{type(reviewer).__name__}")
+    return reviewer, privileged if cfg.privileged is None else bool(cfg.privileged)
+
+
+def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
+    """Evaluate one protocol on ``episodes`` fixed-seed episodes; returns the ``eval_info`` dict
+    (also written to ``<out>/eval_info.json`` when ``out`` is set).
+
+    Call as ``evaluate(EvalConfig(...))`` or ``evaluate(task=..., protocol=..., ...)`` with the
+    fields of :class:`EvalConfig`: ``task``, ``protocol`` (``"pr"|"full"|"fixed12"|"fixed6"``),
+    ``proposer`` (+ ``proposer_options``), ``reviewer`` (+ ``reviewer_options``), ``episodes``,
+    ``seed``, ``workers``, ``out``, ``record`` (one rerun ``.rrd`` per episode under
+    ``<out>/recordings/``), ``max_steps``, env options (``variant``, ``cameras``, ``image_size``,
+    ``action_mode``, ``instructions``), PR options (``inputs``, ``max_resamples``,
+    ``deadline_s``, ``privileged``) and ``progress`` (a tqdm bar).
+
+    Examples:
+        >>> info = evaluate(task="transfer_cube", protocol="fixed12", episodes=4, workers=2,
+        ...                 proposer_options={"noise": 0.02}, out="runs/eval")
+        >>> info["seeds"], sorted(info["episodes"][0])[:4]
+        ([0, 1, 2, 3], ['aborted', 'decisions', 'diverged', 'episode_seed'])
+    """
+    if config is None:
+        config = EvalConfig(**kwargs)
+    elif kwargs:
+        raise TypeError("evaluate: pass an EvalConfig or keyword arguments, not both")
+    cfg = config
+    if cfg.record and cfg.out is None:
+        raise ValueError("record: recordings are written under out; got record=True with out=None")
+    out = None if cfg.out is None else Path(cfg.out)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    proposer = _build_proposer(cfg)
+    reviewer, privileged = _build_reviewer(cfg)
+    try:
+        return _run(cfg, proposer, reviewer, privileged, out)
+    finally:  # close what was built here; objects passed in belong to the caller
+        if reviewer is not None and isinstance(cfg.reviewer, str):
+            reviewer.close()
+        close = getattr(proposer, "close", None)
+        if callable(close) and not isinstance(cfg.proposer, TensorDictModuleBase):
+            close()
+
+
+def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, out: Path | None) -> dict:
+    from tqdm import tqdm
+
+    action_dim = 14 if cfg.action_mode == "joint" else 16
+    priv = dict(task=cfg.task, variant=cfg.variant, action_mode=cfg.action_mode,
+                instructions=cfg.instructions) if privileged else None
+    executor = make_executor(proposer, cfg.protocol, action_dim=action_dim, reviewer=reviewer,
+                             cameras=cfg.cameras, inputs=cfg.inputs, max_resamples=cfg.max_resamples,
+                             deadline_s=cfg.deadline_s, privileged=priv, keep_previews=cfg.record)
+    planner = executor.actor
+    seeds = episode_seeds(cfg.seed, cfg.episodes)
+    n_workers = min(cfg.workers, cfg.episodes)
+    env_kwargs = {k: v for k, v in cfg.env_config.items() if k != "task"}
+
+    def build_env():
+        return make_batched_env(cfg.task, n_workers, parallel=n_workers > 1, **env_kwargs)
+
+    queue = collections.deque(range(cfg.episodes))
+    running: list[_Episode | None] = [None] * n_workers
+    results: dict[int, dict] = {}
+    loop_faults = 0
+    t_start = time.perf_counter()
+    bar = tqdm(total=cfg.episodes, desc=f"{cfg.task}/{cfg.protocol}", unit="ep", disable=not cfg.progress)
+
+    def start(w: int) -> dict:
+        if queue:
+            i = queue.popleft()
+            rec = None
+            if cfg.record:
+                from pact_rl.collectors.eval_recording import EvalEpisodeRecorder
+
+                rec = EvalEpisodeRecorder(cameras=cfg.cameras, action_dim=action_dim,
+                                          title=f"{cfg.task} / {cfg.protocol} / episode {i} / "
+                                                f"seed {seeds[i]}")
+            running[w] = _Episode(i, seeds[i], rec)
+            return {"seed": seeds[i]}
+        running[w] = None
+        return {}
+
+    def finish(w: int, **kw) -> None:
+        ep = running[w]
+        if ep.recorder is not None:
+            path = out / "recordings" / f"episode_{ep.index:04d}_seed{ep.seed}.rrd"
+            ep.recording = str(path.relative_to(out))
+            ep.recorder.write_rrd(path)
+        results[ep.index] = ep.finish(**kw)
+        running[w] = None
+        bar.update(1)
+        done = [r["success"] for r in results.values()]
+        bar.set_postfix(success=f"{sum(done)}/{len(done)}")
+
+    def observe(w: int, row, *, initial: bool) -> None:
+        ep = running[w]
+        if initial:
+            ep.episode_seed = int(row["episode_seed"].item())
+            ep.instruction = str(row["language_instruction"])
+        ep.max_stage = max(ep.max_stage, int(row["stage"].item()))
+        if ep.recorder is not None:
+            ep.recorder.add_frame(ep.steps, {c: row["observation", "image", c].numpy() for c in cfg.cameras})
+
+    def fail_running(where: str, err: Exception) -> None:
+        for w, ep in enumerate(running):
+            if ep is not None:
+                finish(w, success=False, aborted=False, diverged=False, truncated=False,
+                       exception=f"{where}: {type(err).__name__}: {err}")
+
+    env = build_env()
+    try:
+        td = env.reset(list_of_kwargs=[start(w) for w in range(n_workers)])
+        for w in range(n_workers):
+            if running[w] is not None:
+                observe(w, td[w], initial=True)
+        while any(ep is not None for ep in running):
+            active = torch.tensor([ep is not None for ep in running])
+            idx = active.nonzero().squeeze(-1)
+            try:
+                if bool(active.all()):
+                    executor(td)
+                else:
+                    sub = td[idx]
+                    executor(sub)
+                    td[idx] = sub
+            except Exception as err:  # noqa: BLE001 - count it, fail these episodes, go on
+                loop_faults += 1
+                fail_running("policy", err)
+                td = env.reset(list_of_kwargs=[start(w) for w in range(n_workers)])
+                for w in range(n_workers):
+                    if running[w] is not None:
+                        observe(w, td[w], initial=True)
+                continue
+            for w in idx.tolist():  # new decisions: hand their records over from the planner log
+                ep = running[w]
+                if int(td["counter"][w]) == 1:
+                    d = planner.log.pop(int(td["pr", "decision"][w]))
+                    if d is not None:
+                        ep.decisions.append(d.to_json())
+                        if ep.recorder is not None:
+                            ep.recorder.add_decision(ep.steps, d)
+            if not bool(active.all()):
+                td.set("_step", active)
+            try:
+                td = env.step(td)
+            except Exception as err:  # noqa: BLE001 - a worker died: rebuild the env
+                loop_faults += 1
+                fail_running("env step", err)
+                try:
+                    env.close(raise_if_closed=False)
+                except Exception:  # noqa: BLE001 - the env is being replaced anyway
+                    pass
+                env = build_env()
+                td = env.reset(list_of_kwargs=[start(w) for w in range(n_workers)])
+                for w in range(n_workers):
+                    if running[w] is not None:
+                        observe(w, td[w], initial=True)
+                continue
+            nxt = td["next"]
+            resets = torch.zeros(n_workers, dtype=torch.bool)
+            kwargs = [{} for _ in range(n_workers)]
+            for w in idx.tolist():
+                ep, row = running[w], nxt[w]
+                aborted = bool(row["aborted"].item())
+                if not aborted:
+                    if ep.recorder is not None:
+                        ep.recorder.add_action(ep.steps, td["action"][w].numpy())
+                    ep.steps += 1
+                    observe(w, row, initial=False)
+                if ep.recorder is not None:
+                    ep.recorder.add_flags(ep.steps, bool(row["success"].item()), aborted)
+                if bool(row["done"].item()):
+                    last = ep.decisions[-1] if ep.decisions else None
+                    exception = last["exception"] if aborted and last is not None else None
+                    finish(w, success=bool(row["success"].item()), aborted=aborted,
+                           diverged=bool(row["diverged"].item()),
+                           truncated=bool(row["truncated"].item()), exception=exception)
+                    kwargs[w] = start(w)
+                    resets[w] = running[w] is not None
+            td = step_mdp(td, keep_other=True, exclude_action=False)
+            td.pop("_step", None)
+            if resets.any():
+                td.set("_reset", resets.unsqueeze(-1))
+                td_reset = env.reset(td, select_reset_only=True, list_of_kwargs=kwargs)
+                td = td_reset
+                for w in resets.nonzero().squeeze(-1).tolist():
+                    observe(w, td[w], initial=True)
+    finally:
+        bar.close()
+        env.close(raise_if_closed=False)
+        planner.close()
+
+    episodes = [results[i] for i in range(cfg.episodes)]
+    info = {"config": cfg.to_json(), "seeds": seeds, "wall_s": time.perf_counter() - t_start,
+            "aggregate": summarize(episodes, loop_faults=loop_faults), "episodes": episodes}
+    if out is not None:
+        write_json_atomic(out / "eval_info.json", info)
+    return info

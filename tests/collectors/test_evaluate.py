@@ -1,0 +1,265 @@
+"""evaluate(): matched fixed seeds across protocols, a complete eval_info.json, fault accounting,
+aggregates on known answers, early refusal of bad configurations, rerun recordings, the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+import pact_rl.collectors.evaluate as ev
+from pact_rl.collectors.evaluate import EvalConfig, evaluate, summarize
+from pact_rl.envs import make_env
+from pact_rl.envs.experts.evaluate import wilson_interval
+
+from tests.collectors.exec_helpers import HoldProposer, TableReviewer
+
+SMALL = dict(task="transfer_cube", image_size=32, max_steps=20, progress=False)
+EPISODE_KEYS = {"index", "seed", "episode_seed", "instruction", "success", "steps", "max_stage",
+                "aborted", "diverged", "exception", "termination", "recording", "decisions"}
+
+
+def test_same_seeds_across_protocols_and_complete_eval_info(tmp_path):
+    infos = {}
+    for protocol, reviewer in (("fixed12", None), ("pr", TableReviewer({}, 8))):
+        out = tmp_path / protocol
+        infos[protocol] = evaluate(protocol=protocol, reviewer=reviewer, episodes=3, seed=5,
+                                   workers=2, out=str(out), proposer_options={"noise": 0.01}, **SMALL)
+        on_disk = json.loads((out / "eval_info.json").read_text())
+        assert on_disk["aggregate"] == infos[protocol]["aggregate"]
+        assert not list(out.glob("*.tmp"))  # written atomically
+    fixed, pr = infos["fixed12"], infos["pr"]
+    assert fixed["seeds"] == pr["seeds"] == [5, 6, 7]
+    for a, b in zip(fixed["episodes"], pr["episodes"]):
+        assert set(a) == EPISODE_KEYS
+        assert (a["seed"], a["episode_seed"], a["instruction"]) == (b["seed"], b["episode_seed"],
+                                                                     b["instruction"])
+    # episode i is the episode make_env(seed=seed + i) starts with
+    for e in fixed["episodes"]:
+        env = make_env("transfer_cube", cameras=("top",), image_size=32, seed=e["seed"])
+        assert int(env.reset()["episode_seed"]) == e["episode_seed"]
+        env.close()
+    # 20 steps: fixed-12 decides at 0 and 12; PR (k = 8) at 0, 8 and 16
+    assert [d["step"] for d in fixed["episodes"][0]["decisions"]] == [0, 12]
+    assert [d["step"] for d in pr["episodes"][0]["decisions"]] == [0, 8, 16]
+    assert all(e["steps"] == 20 and e["termination"] == "timeout" for e in pr["episodes"])
+    agg = pr["aggregate"]
+    assert agg["episodes"] == 3 and agg["decisions"] == 9
+    assert agg["mean_approved_horizon"] == 8.0 and agg["proposals_per_decision"] == 1.0
+    assert agg["technical_faults"] == 0 and agg["terminations"]["timeout"] == 3
+    assert agg["latency_s"]["proposal"]["n"] == 9 and agg["latency_s"]["review"]["p99"] >= 0
+    d = pr["episodes"][0]["decisions"][0]
+    assert d["statuses"] == {"4": "A", "8": "A", "12": "R", "16": "R"}
+    assert d["attempts"][0]["reasons"]["12"].endswith("blocked at 12")
+
+
+def test_exhausted_retries_and_exceptions_end_episodes_as_counted_failures(tmp_path):
+    # proposals are numbered in call order; 2 episodes, 1 worker
+    # episode 0: four valid vetoes -> retry_exhausted; episode 1: four timeouts -> exception
+    table = {1: 0, 2: 0, 3: 0, 4: 0, 5: "timeout", 6: "timeout", 7: "timeout", 8: "timeout"}
+    info = evaluate(protocol="pr", proposer=HoldProposer(), reviewer=TableReviewer(table, 16),
+                    episodes=2, workers=1, out=str(tmp_path), **SMALL)
+    e0, e1 = info["episodes"]
+    assert (e0["termination"], e0["aborted"], e0["success"], e0["exception"], e0["steps"]) == \
+        ("retry_exhausted", True, False, None, 0)
+    assert (e1["termination"], e1["aborted"], e1["success"], e1["steps"]) == ("exception", True, False, 0)
+    assert e1["exception"].startswith("timeout: scripted timeout on proposal 8")
+    assert e0["decisions"][0]["proposals"] == 4 and e0["decisions"][0]["retries"] == 3
+    agg = info["aggregate"]
+    assert agg["retry_exhausted"] == 1 and agg["exception_terminations"] == 1
+    assert agg["technical_faults"] == 4 and agg["success_rate"] == 0.0
+    assert agg["mean_approved_horizon"] is None and agg["proposals_per_decision"] == 4.0
+
+
+def test_policy_crash_is_counted_and_the_run_goes_on(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = ev.make_executor
+
+    def flaky(*args, **kwargs):
+        executor = real(*args, **kwargs)
+        forward = executor.forward
+
+        def crash_once(td):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise RuntimeError("injected policy crash")
+            return forward(td)
+
+        executor.forward = crash_once
+        return executor
+
+    monkeypatch.setattr(ev, "make_executor", flaky)
+    info = evaluate(protocol="full", proposer=HoldProposer(), episodes=2, workers=1, **SMALL)
+    e0, e1 = info["episodes"]
+    assert e0["termination"] == "exception" and "injected policy crash" in e0["exception"]
+    assert e0["steps"] == 2 and e1["termination"] == "timeout" and e1["steps"] == 20
+    assert info["aggregate"]["loop_faults"] == 1 and info["aggregate"]["technical_faults"] == 1
+
+
+def test_summarize_known_answers():
+    def dec(k, proposals, faults, lat):
+        return {"k": k, "proposals": proposals, "faults": faults, "proposal_latency_s": lat,
+                "review_latency_s": 0.0, "attempts": [
+                    {"proposal_latency_s": lat / proposals, "review_latency_s": 0.1,
+                     "statuses": {"4": "A"}} for _ in range(proposals)]}
+
+    eps = [
+        {"success": True, "steps": 100, "termination": "success", "decisions": [dec(16, 1, 0, 1.0), dec(8, 2, 1, 2.0)]},
+        {"success": False, "steps": 30, "termination": "retry_exhausted", "decisions": [dec(4, 1, 0, 1.0), dec(0, 4, 0, 4.0)]},
+        {"success": False, "steps": 10, "termination": "exception", "decisions": [dec(0, 4, 4, 4.0)]},
+    ]
+    agg = summarize(eps, loop_faults=2)
+    assert agg["successes"] == 1 and agg["success_rate"] == pytest.approx(1 / 3)
+    assert agg["wilson_95"] == list(wilson_interval(1, 3))
+    assert agg["mean_approved_horizon"] == pytest.approx((16 + 8 + 4) / 3)
+    assert agg["proposals_per_decision"] == pytest.approx((1 + 2 + 1 + 4 + 4) / 5)
+    assert agg["technical_faults"] == 5 + 2 and agg["loop_faults"] == 2
+    assert agg["terminations"] == {"success": 1, "timeout": 0, "retry_exhausted": 1, "exception": 1,
+                                   "diverged": 0}
+    assert agg["latency_s"]["proposal"]["n"] == 12
+    assert agg["latency_s"]["proposal"]["p50"] == pytest.approx(1.0)
+    assert agg["latency_s"]["decision"]["p90"] == pytest.approx(np.percentile([1, 2, 1, 4, 4], 90))
+    assert agg["mean_steps"] == pytest.approx(140 / 3)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(protocol="pr"), "reviewer: protocol 'pr' needs a reviewer"),
+    (dict(protocol="full", reviewer="replay"), "executes a fixed prefix without review"),
+    (dict(protocol="fixed8"), "protocol must be one of"),
+    (dict(protocol="full", episodes=0), "episodes: expected an int >= 1, got 0"),
+    (dict(protocol="full", workers=0), "workers: expected an int >= 1"),
+    (dict(protocol="full", proposer="nope"), "proposer must be one of"),
+    (dict(protocol="pr", reviewer="gpt"), "reviewer must be one of"),
+    (dict(protocol="pr", reviewer="vlm"), "reviewer 'vlm' needs base_url and model"),
+    (dict(protocol="full", cameras=()), "cameras: expected at least one camera"),
+    (dict(protocol="full", record=True), "record: recordings are written under out"),
+    (dict(protocol="full", proposer_options={"noise": -1}), "noise: expected a finite number >= 0"),
+])
+def test_bad_config_fails_before_any_episode(kwargs, match, monkeypatch):
+    def no_env(*a, **k):
+        raise AssertionError("an env was built")
+
+    monkeypatch.setattr(ev, "make_batched_env", no_env)
+    with pytest.raises((ValueError, TypeError), match=match):
+        evaluate(**{**SMALL, **kwargs})
+
+
+def test_replay_reviewer_end_to_end_with_recording(tmp_path):
+    info = evaluate(protocol="pr", reviewer="replay", reviewer_options={"progress_required": False},
+                    episodes=1, workers=1, out=str(tmp_path), record=True,
+                    proposer_options={"noise": 0.0}, **SMALL)
+    ep = info["episodes"][0]
+    first = ep["decisions"][0]
+    # a noise-free expert prefix is safe: every checkpoint approved by the simulator replay
+    assert first["statuses"] == {"4": "A", "8": "A", "12": "A", "16": "A"} and first["k"] == 16
+    rrd = tmp_path / ep["recording"]
+    assert rrd.exists() and rrd.stat().st_size > 10_000
+    assert ep["recording"] == "recordings/episode_0000_seed0.rrd"
+
+
+def test_noise_free_expert_succeeds_closed_loop():
+    # the full chunk protocol over the noise-free scripted proposer is the expert itself
+    info = evaluate(task="transfer_cube", protocol="full", episodes=1, image_size=32, max_steps=400,
+                    progress=False, proposer_options={"noise": 0.0})
+    ep = info["episodes"][0]
+    assert ep["success"] and ep["termination"] == "success" and ep["max_stage"] == 4
+    assert 150 < ep["steps"] < 400
+
+
+def test_cli_evaluate(tmp_path, capsys):
+    from pact_rl.cli import main
+
+    rc = main(["evaluate", "--task", "transfer_cube", "--protocol", "fixed6", "--proposer", "scripted",
+               "--noise", "0.01", "--reviewer", "none", "--episodes", "1", "--seed", "3",
+               "--workers", "1", "--out", str(tmp_path), "--max-steps", "12", "--image-size", "32",
+               "--cameras", "top", "--quiet"])
+    assert rc == 0
+    info = json.loads((tmp_path / "eval_info.json").read_text())
+    assert info["seeds"] == [3] and info["config"]["protocol"] == "fixed6"
+    assert [d["step"] for d in info["episodes"][0]["decisions"]] == [0, 6]
+    assert "success" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--task", "transfer_cube", "--protocol", "pr", "--reviewer", "none",
+              "--episodes", "1", "--out", str(tmp_path)])
+
+
+def test_config_round_trip():
+    cfg = EvalConfig(task="transfer_cube", protocol="pr", reviewer="replay", episodes=2)
+    assert cfg.to_json()["reviewer"] == "replay" and cfg.to_json()["cameras"] == ["top"]
+
+
+def test_recipe_smoke_matched_protocols(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "recipes" / "evaluate.py"
+    spec = importlib.util.spec_from_file_location("recipe_evaluate", path)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    assert json.loads(recipe.DEFAULT_CONFIG.read_text()) == recipe.DEFAULT  # the JSON mirrors it
+    summary = recipe.main(["--out", str(tmp_path), "--set", 'protocols=["fixed6", "pr"]',
+                           "--set", "eval.episodes=1", "--set", "eval.max_steps=8",
+                           "--set", "eval.image_size=32", "--set", "eval.workers=1",
+                           "--set", "eval.progress=false", "--set", "eval.seed=4",
+                           "--set", 'review.options={"progress_required": false}'])
+    assert summary["seeds"] == [4] and [r["protocol"] for r in summary["protocols"]] == ["fixed6", "pr"]
+    for protocol in ("fixed6", "pr"):
+        assert json.loads((tmp_path / protocol / "eval_info.json").read_text())["seeds"] == [4]
+    assert (tmp_path / "summary.json").exists()
+    with pytest.raises(ValueError, match="unknown field 'eval.episode'"):
+        recipe.main(["--out", str(tmp_path), "--set", "eval.episode=3"])
+
+
+def test_vlm_reviewer_end_to_end_through_the_cli(tmp_path, monkeypatch):
+    from pact_rl.cli import main
+    from tests.collectors.openai_server import OpenAIServer, Reply, answer, request_horizon
+
+    def script(body, index):
+        h = request_horizon(body)
+        if index == 0:  # the very first request fails at the transport level: counted, resampled
+            return Reply(status=503)
+        return answer("approve") if h <= 8 else answer("reject", h, f"the cube slips by {h}")
+
+    monkeypatch.setenv("PACT_TEST_KEY", "sk-test")
+    with OpenAIServer(script, api_key="sk-test") as server:
+        rc = main(["evaluate", "--task", "transfer_cube", "--protocol", "pr", "--reviewer", "vlm",
+                   "--base-url", server.base_url, "--model", "test-model",
+                   "--api-key-env", "PACT_TEST_KEY", "--episodes", "1", "--max-steps", "10",
+                   "--image-size", "32", "--out", str(tmp_path), "--quiet", "--noise", "0.0"])
+        n_requests = server.count
+    assert rc == 0
+    info = json.loads((tmp_path / "eval_info.json").read_text())
+    first = info["episodes"][0]["decisions"][0]
+    assert first["faults"] == 1 and first["proposals"] == 2 and first["k"] == 8
+    assert first["attempts"][0]["exception"].startswith("transport:")
+    assert first["attempts"][1]["reasons"]["12"] == "the cube slips by 12"
+    assert [d["step"] for d in info["episodes"][0]["decisions"]] == [0, 8]
+    assert info["aggregate"]["technical_faults"] == 1
+    assert n_requests == 4 * 3  # two proposals at step 0, one at step 8
+
+
+def test_env_failure_is_counted_and_the_env_rebuilt(monkeypatch):
+    real = ev.make_batched_env
+    built = []
+
+    def failing_once(*args, **kwargs):
+        env = real(*args, **kwargs)
+        built.append(env)
+        if len(built) == 1:
+            step, calls = env.step, {"n": 0}
+
+            def step_or_die(td):
+                calls["n"] += 1
+                if calls["n"] == 4:
+                    raise BrokenPipeError("worker 0 died")
+                return step(td)
+
+            env.step = step_or_die
+        return env
+
+    monkeypatch.setattr(ev, "make_batched_env", failing_once)
+    info = evaluate(protocol="fixed6", proposer=HoldProposer(), episodes=2, workers=1, **SMALL)
+    e0, e1 = info["episodes"]
+    assert len(built) == 2  # a fresh env after the failure
+    assert e0["termination"] == "exception" and e0["exception"].startswith("env step: BrokenPipeError")
+    assert e0["steps"] == 3 and e1["termination"] == "timeout" and e1["steps"] == 20
+    assert info["aggregate"]["loop_faults"] == 1 and info["aggregate"]["exception_terminations"] == 1
