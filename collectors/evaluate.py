@@ -393,6 +393,10 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, out: Path | None
     n_workers = min(cfg.workers, cfg.episodes)
     env_kwargs = {k: v for k, v in cfg.env_config.items() if k != "task"}
 
+    history = getattr(proposer, "history_spec", None)  # (cameras, N) for world-model proposers
+    if history is not None:
+        env_kwargs["history"] = history
+
     def build_env():
         return make_batched_env(cfg.task, n_workers, parallel=n_workers > 1, **env_kwargs)
 

@@ -272,14 +272,26 @@ class AbortableEnv(TransformedEnv):
 
 
 # ------------------------------------------------------------------------------ env builders
-def make_worker_env(task: str, *, sim_state: bool = True, **env_kwargs) -> TransformedEnv:
+def make_worker_env(task: str, *, sim_state: bool = True, history: tuple | None = None,
+                    **env_kwargs) -> TransformedEnv:
     """One env for a batched-env worker: ``make_env(task, sim_state=..., **env_kwargs)`` with
     ``InitTracker`` and :func:`executor_primer` (top-level, so it pickles into worker processes
-    through ``functools.partial``)."""
+    through ``functools.partial``).
+
+    ``history=(cameras, num_frames)`` adds the history buffer a world-model proposer reads
+    (:func:`pact_rl.modules.actor.history_transform`; proposers that need it expose it as their
+    ``history_spec``)."""
     from pact_rl.envs import make_env
 
     env = make_env(task, sim_state=sim_state, **env_kwargs)
-    return TransformedEnv(env, Compose(InitTracker(), executor_primer(env.action_spec.shape[-1])))
+    transforms = [InitTracker()]
+    if history is not None:
+        from pact_rl.modules.actor import history_transform
+
+        cameras, num_frames = history
+        transforms.append(history_transform(tuple(cameras), int(num_frames)))
+    transforms.append(executor_primer(env.action_spec.shape[-1]))
+    return TransformedEnv(env, Compose(*transforms))
 
 
 def make_batched_env(task: str, num_workers: int, *, parallel: bool = False,

@@ -286,6 +286,10 @@ def make_proposer(name: str, **kwargs) -> TensorDictModuleBase:
     return factory(**kwargs)
 
 
+# the trained world model (pact_rl.modules.actor.PactWAMPolicy), options: checkpoint, steps, bf16
+register_proposer("policy", "pact_rl.modules.actor:policy_proposer")
+
+
 @register_proposer("scripted")
 def scripted_proposer(task: str, **kwargs) -> ScriptedNoisyProposer:
     """``ScriptedNoisyProposer(task, **kwargs)`` (options: ``noise, bad_prob, bad_scale, seed``)."""

@@ -45,7 +45,7 @@ from pact_rl.modules.codec import CodecDecoder, TiTokVAE, codec_fingerprint, loa
 from pact_rl.modules.flow import JointFlowSampler, load_flow
 from pact_rl.modules.history import HistoryEncoder, load_history_encoder
 
-__all__ = ["PactWAMPolicy", "history_transform", "load_policy", "POLICY_FORMAT"]
+__all__ = ["PactWAMPolicy", "history_transform", "save_policy", "load_policy", "policy_proposer", "POLICY_FORMAT"]
 
 POLICY_FORMAT = "pact_rl.policy/1"
 
@@ -156,6 +156,12 @@ class PactWAMPolicy(TensorDictSequential):
     def action_dim(self) -> int:
         return self.sampler.flow.config.action_dim
 
+    @property
+    def history_spec(self) -> tuple[tuple[str, ...], int]:
+        """``(cameras, N)``: what the env's history buffer must hold (used by
+        ``pact_rl.collectors.evaluate`` to add :func:`history_transform` to every env worker)."""
+        return self.cameras, self.num_frames
+
     def history_transform(self) -> Compose:
         """The env transform this policy reads its history from."""
         return history_transform(self.cameras, self.num_frames)
@@ -231,3 +237,26 @@ def load_policy(path: str | os.PathLike, *, steps: int = 10, bf16: bool = False,
                                steps=steps, reuse_context_kv=reuse_context_kv, generator=generator)
     policy = PactWAMPolicy(encoder, sampler, codec, bf16=bf16, metadata=meta)
     return policy.to(map_location).eval()
+
+
+def policy_proposer(task: str, *, checkpoint: str, cameras=("top",), image_size: int = 96, action_mode: str = "joint",
+                    seed: int = 0, steps: int = 10, bf16: bool = False, **_env_config) -> PactWAMPolicy:
+    """Proposer factory of a trained policy for ``pact_rl.collectors.evaluate`` (registered there as
+    ``"policy"``; options ``checkpoint``, ``steps``, ``bf16``).
+
+    The policy's ``history_transform()`` must run on the env (the evaluation adds it to every worker);
+    checks that the evaluated cameras, image size and action mode fit the checkpoint."""
+    gen = torch.Generator().manual_seed(int(seed))
+    policy = load_policy(checkpoint, steps=steps, bf16=bf16, generator=gen)
+    missing = [c for c in policy.cameras if c not in tuple(cameras)]
+    if missing:
+        raise ValueError(f"cameras: the policy at {checkpoint} reads cameras {list(policy.cameras)}; the "
+                         f"evaluation renders {list(cameras)} (missing {missing})")
+    size = policy.history_encoder.config.image_size
+    if size != image_size:
+        raise ValueError(f"image_size: the policy at {checkpoint} takes {size} px images, the evaluation renders {image_size}")
+    expected = {"joint": 14, "ee": 16}[action_mode]
+    if policy.action_dim != expected:
+        raise ValueError(f"action_mode: the policy at {checkpoint} outputs {policy.action_dim}-D actions, "
+                         f"action_mode {action_mode!r} expects {expected}")
+    return policy

@@ -140,3 +140,22 @@ def test_ddp_two_processes(setup, tmp_path):
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert "2 rank(s)" in proc.stdout and "DDP: replicas in sync across 2 ranks" in proc.stdout
     assert (out / "checkpoints" / "step-00000002" / "policy" / "policy.json").exists()
+
+
+def test_trained_policy_evaluates_closed_loop(train_wam, setup, tmp_path):
+    """The checkpoint as the "policy" proposer of pact_rl.collectors.evaluate, full chunks, 2 workers."""
+    from pact_rl.collectors.evaluate import evaluate
+
+    res = train_wam.cli(_args(setup, tmp_path / "run", "--max-steps", "1"))
+    info = evaluate(task="transfer_cube", protocol="full", proposer="policy",
+                    proposer_options={"checkpoint": str(Path(res["checkpoint"]) / "policy"), "steps": 2},
+                    episodes=2, workers=2, seed=0, max_steps=20, image_size=32, cameras=("top",),
+                    out=str(tmp_path / "eval"), progress=False)
+    assert info["aggregate"]["episodes"] == 2 and len(info["episodes"]) == 2
+    assert all(ep["steps"] == 20 for ep in info["episodes"])  # an untrained policy: truncated, not crashed
+    assert info["aggregate"]["decisions"] == 4  # 20 steps in chunks of 16: 2 decisions per episode
+    assert (tmp_path / "eval" / "eval_info.json").exists()
+    with pytest.raises(ValueError, match="image_size"):
+        evaluate(task="transfer_cube", protocol="full", proposer="policy",
+                 proposer_options={"checkpoint": str(Path(res["checkpoint"]) / "policy")},
+                 episodes=1, image_size=48, progress=False)
