@@ -124,7 +124,9 @@ def test_veto_at_4_returns_at_once_and_cancels_the_rest():
 def test_veto_blocking_4_from_a_later_review_also_ends_early():
     rv = Scripted({4: A, 8: R(4), 12: A, 16: A}, delays={12: 1.5, 16: 1.5})
     pr = run(rv, deadline_s=5.0)
-    assert pr.k == 0 and pr.latency_s < 1.0 and pr.cancelled == (12, 16) and pr.exception is None
+    # review 4 (no delay) may answer before or after review 8's veto: either way it is not a fault
+    assert pr.k == 0 and pr.latency_s < 1.0 and pr.exception is None
+    assert set(pr.cancelled) in ({12, 16}, {4, 12, 16}) and pr.statuses[8] == "R"
 
 
 def test_fault_seen_before_the_veto_counts():
