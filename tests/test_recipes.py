@@ -3,6 +3,8 @@
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
@@ -22,3 +24,22 @@ def test_benchmark_env_smoke(tmp_path, capsys):
     assert result["render_ms_visual_twins"] > 0 and result["render_ms_asset_meshes"] > 0
     assert "ratio torchrl/raw" in capsys.readouterr().out
     assert (tmp_path / "r.json").exists()
+
+
+def test_benchmark_smoothing_smoke(tmp_path, capsys):
+    out = tmp_path / "smoothing.json"
+    result = _load("benchmark_smoothing").main(["--episodes", "1", "--protocols", "fixed6", "--max-steps", "30",
+                                                "--image-size", "32", "--json", str(out)])
+    agg = result["protocols"]["fixed6"]
+    assert set(agg) == {"raw", "smoothed"} and out.exists()
+    for name in agg:
+        assert agg[name]["aggregate"]["episodes"] == 1 and agg[name]["episodes"][0]["steps"] == 30
+    assert "ratio smoothed/raw jerk at boundaries" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_benchmark_policy_runs(tmp_path):
+    """All allocations, K/V reuse and bf16 in fresh processes (~2 min on 2 cores): slow, out of CI."""
+    result = _load("benchmark_policy").main(["--repeats", "1", "--json", str(tmp_path / "p.json")])
+    assert set(result["ratios_vs_0:0:16"]) == {"8:6:2", "0:16:0", "0:0:16"}
+    assert 0 < result["flow_fraction_of_bf16_peak"][1]["fraction_of_peak"] < 1.5
