@@ -21,8 +21,6 @@ public ``titok_ll32_vae_c16`` checkpoint so that ``codec_titok.py`` can load it)
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -34,6 +32,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+
+from pact_rl.modules.checkpoint import fingerprint, load_checkpoint, save_checkpoint
 
 __all__ = [
     "CodecConfig",
@@ -49,6 +49,7 @@ __all__ = [
 
 
 INIT_LOGVAR = -8.0  # initial posterior log-variance (see TiTokVAE.__init__)
+CODEC_FORMAT = "pact_rl.codec/1"
 
 # ----------------------------------------------------------------------------------------------
 # config
@@ -468,68 +469,24 @@ class CodecDecoder(TensorDictModuleBase):
 # checkpoints
 
 
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def save_codec(path: str | os.PathLike, model: TiTokVAE) -> tuple[Path, Path]:
     """Write ``<path>.safetensors`` (weights) and ``<path>.json`` (config + fingerprint), atomically.
 
     ``path`` is given without extension; returns the two file paths."""
-    from safetensors.torch import save_file
-
     if not isinstance(model, TiTokVAE):
         raise TypeError(f"model: expected a TiTokVAE, got {type(model).__name__}")
-    base = Path(path)
-    base.parent.mkdir(parents=True, exist_ok=True)
-    weights, meta = base.with_name(base.name + ".safetensors"), base.with_name(base.name + ".json")
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    _atomic_write(weights, lambda p: save_file(state, str(p)))
-    info = {"format": "pact_rl.codec/1", "config": model.config.to_dict(), "fingerprint": codec_fingerprint(model)}
-    _atomic_write(meta, lambda p: p.write_text(json.dumps(info, indent=2) + "\n"))
-    return weights, meta
+    return save_checkpoint(path, model, format=CODEC_FORMAT)
 
 
 def load_codec(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> TiTokVAE:
     """Load a codec written by :func:`save_codec` (``path`` with or without extension)."""
-    from safetensors.torch import load_file
-
-    base = Path(path)
-    if base.suffix in (".safetensors", ".json"):
-        base = base.with_suffix("")
-    weights, meta = base.with_name(base.name + ".safetensors"), base.with_name(base.name + ".json")
-    for f in (weights, meta):
-        if not f.is_file():
-            raise FileNotFoundError(f"load_codec: expected {f} (written by save_codec), not found")
-    info = json.loads(meta.read_text())
-    model = TiTokVAE(CodecConfig.from_dict(info["config"]))
-    state = load_file(str(weights), device=str(map_location))
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(f"load_codec: {weights} does not match its config; missing keys {missing}, "
-                         f"unexpected keys {unexpected}")
-    model.to(map_location)
-    fp = info.get("fingerprint")
-    if fp is not None and fp != codec_fingerprint(model):
-        raise ValueError(f"load_codec: fingerprint mismatch for {weights}: file records {fp}, "
-                         f"weights give {codec_fingerprint(model)}")
-    return model
+    return load_checkpoint(path, lambda cfg: TiTokVAE(CodecConfig.from_dict(cfg)), owner="load_codec",
+                           writer="save_codec", format=CODEC_FORMAT, map_location=map_location)
 
 
 def codec_fingerprint(model: TiTokVAE) -> str:
     """A short hex digest of the config and every parameter/buffer (names, dtypes, shapes, bytes)."""
-    h = hashlib.sha256(json.dumps(model.config.to_dict(), sort_keys=True).encode())
-    for name, t in sorted(model.state_dict().items()):
-        t = t.detach().cpu().contiguous()
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()[:16]
+    return fingerprint(_check_codec(model))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -37,8 +37,6 @@ once per proposal (:meth:`precompute_context`) and reused by every Euler step.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -48,7 +46,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .checkpoint import fingerprint, load_checkpoint, save_checkpoint
 from .flow_layout import PositionLayout, attention_mask, check_variant, position_layout
+
+FLOW_FORMAT = "pact_rl.flow/1"
 
 __all__ = ["FlowConfig", "ContextKV", "FlowTransformer", "save_flow", "load_flow", "flow_fingerprint"]
 
@@ -480,70 +481,21 @@ class FlowTransformer(nn.Module):
 # checkpoints
 
 
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _paths(path: str | os.PathLike) -> tuple[Path, Path]:
-    base = Path(path)
-    if base.suffix in (".safetensors", ".json"):
-        base = base.with_suffix("")
-    return base.with_name(base.name + ".safetensors"), base.with_name(base.name + ".json")
-
-
 def save_flow(path: str | os.PathLike, model: FlowTransformer) -> tuple[Path, Path]:
     """Write ``<path>.safetensors`` (weights) and ``<path>.json`` (config + fingerprint), atomically.
 
     ``path`` is given without extension; returns the two file paths."""
-    from safetensors.torch import save_file
-
     if not isinstance(model, FlowTransformer):
         raise TypeError(f"model: expected a FlowTransformer, got {type(model).__name__}")
-    weights, meta = _paths(path)
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    _atomic_write(weights, lambda p: save_file(state, str(p)))
-    info = {"format": "pact_rl.flow/1", "config": model.config.to_dict(), "fingerprint": flow_fingerprint(model)}
-    _atomic_write(meta, lambda p: p.write_text(json.dumps(info, indent=2) + "\n"))
-    return weights, meta
+    return save_checkpoint(path, model, format=FLOW_FORMAT)
 
 
 def load_flow(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> FlowTransformer:
     """Load a model written by :func:`save_flow` (``path`` with or without extension)."""
-    from safetensors.torch import load_file
-
-    weights, meta = _paths(path)
-    for f in (weights, meta):
-        if not f.is_file():
-            raise FileNotFoundError(f"load_flow: expected {f} (written by save_flow), not found")
-    info = json.loads(meta.read_text())
-    if info.get("format") != "pact_rl.flow/1":
-        raise ValueError(f"load_flow: {meta} has format {info.get('format')!r}, expected 'pact_rl.flow/1'")
-    model = FlowTransformer(FlowConfig.from_dict(info["config"]))
-    state = load_file(str(weights), device=str(map_location))
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(f"load_flow: {weights} does not match its config; missing keys {missing}, "
-                         f"unexpected keys {unexpected}")
-    model.to(map_location)
-    fp = info.get("fingerprint")
-    if fp is not None and fp != flow_fingerprint(model):
-        raise ValueError(f"load_flow: fingerprint mismatch for {weights}: file records {fp}, "
-                         f"weights give {flow_fingerprint(model)}")
-    return model
+    return load_checkpoint(path, lambda cfg: FlowTransformer(FlowConfig.from_dict(cfg)), owner="load_flow",
+                           writer="save_flow", format=FLOW_FORMAT, map_location=map_location)
 
 
 def flow_fingerprint(model: FlowTransformer) -> str:
     """A short hex digest of the config and every saved tensor (names, dtypes, shapes, bytes)."""
-    h = hashlib.sha256(json.dumps(model.config.to_dict(), sort_keys=True).encode())
-    for name, t in sorted(model.state_dict().items()):
-        t = t.detach().cpu().contiguous()
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()[:16]
+    return fingerprint(model)
