@@ -19,7 +19,7 @@ The reviewers themselves (``VLMReviewer``, ``ReplayReviewer``) are TensorDict-si
 
 from __future__ import annotations
 
-import importlib
+from pact_rl._lazy import lazy_exports
 
 _EXPORTS = {
     "controller": ("select_prefix", "CHECKPOINTS"),
@@ -32,18 +32,4 @@ _EXPORTS = {
     "evaluate": ("evaluate", "EvalConfig"),
     "diagnostics": ("diagnose_review", "save_proposal", "load_proposals", "make_expert_proposals"),
 }
-_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
-__all__ = sorted(_WHERE)
-
-
-def __getattr__(name: str):
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module 'pact_rl.collectors' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

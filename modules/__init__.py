@@ -18,7 +18,7 @@ importing the package does not pull in HF transformers.
 
 from __future__ import annotations
 
-import importlib
+from pact_rl._lazy import lazy_exports
 
 _EXPORTS = {
     "codec": ("CodecConfig", "TiTokVAE", "CodecEncoder", "CodecDecoder", "save_codec", "load_codec",
@@ -31,18 +31,4 @@ _EXPORTS = {
     "reviewers": ("VLMReviewer", "ReplayReviewer"),
     "actor": ("PactWAMPolicy", "history_transform", "load_policy"),
 }
-_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
-__all__ = sorted(_WHERE)
-
-
-def __getattr__(name: str):
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module 'pact_rl.modules' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -27,6 +27,7 @@ no-op): DINOv3 randomly rescales its position coordinates in training mode.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from dataclasses import dataclass
 
@@ -98,7 +99,7 @@ def _to_unit_float(images: torch.Tensor, image_size: int, name: str) -> torch.Te
     return images.float()
 
 
-class PatchFeatureBackend(nn.Module):
+class PatchFeatureBackend(nn.Module, abc.ABC):
     """Base class of the frozen backends: images ``[B, 3, S, S]`` -> features float32 ``[B, C, g, g]``.
 
     Subclasses set ``image_size`` (S), ``feature_dim`` (C), ``grid_size`` (g) and implement
@@ -128,8 +129,9 @@ class PatchFeatureBackend(nn.Module):
         """Settings that change the features but are not in the weights (for ``FeatureCache``'s fingerprint)."""
         return {"backend": self.name, "image_size": self.image_size, "feature_shape": list(self.feature_shape)}
 
+    @abc.abstractmethod
     def _features(self, x: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """Float images ``[B, 3, S, S]`` in [0, 1] -> features ``[B, C, g, g]`` (the backend's own pass)."""
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = _to_unit_float(images, self.image_size, f"{type(self).__name__}")
