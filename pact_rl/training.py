@@ -47,7 +47,8 @@ def config_from_dict(cls, d: dict):
 
 def apply_override(d: dict, item: str) -> None:
     """``a.b.c=value`` into the nested dict ``d``; value parsed as JSON, else kept a string. Keys
-    must exist, except inside a dict-valued ``*overrides`` field (``codec.overrides.image_size=32``)."""
+    must exist, except inside a dict-valued ``*overrides`` / ``*options`` field
+    (``codec.overrides.image_size=32``, ``proposer.options.noise=0.05``)."""
     key, sep, raw = item.partition("=")
     if not sep:
         raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
@@ -60,9 +61,9 @@ def apply_override(d: dict, item: str) -> None:
         if not isinstance(node.get(p), dict):
             raise ValueError(f"--set {key}: {'.'.join(parts[:i + 1])} is not a config section")
         node = node[p]
-    free = len(parts) > 2 and parts[-2].endswith("overrides")
+    free = len(parts) > 1 and parts[-2].endswith(("overrides", "options"))
     if parts[-1] not in node and not free:
-        raise ValueError(f"--set {key}: unknown field {parts[-1]!r}; known: {sorted(node)}")
+        raise ValueError(f"--set {key}: unknown field {key!r}; known: {sorted(node)}")
     node[parts[-1]] = value
 
 

@@ -22,6 +22,8 @@ import json
 import os
 from pathlib import Path
 
+from pact_rl import training
+
 DEFAULT_CONFIG = Path(__file__).with_suffix(".json")
 DEFAULT = {
     "out": "runs/eval",
@@ -53,20 +55,10 @@ def _merge_checked(base: dict, update: dict, where: str = "") -> dict:
 
 
 def apply_override(cfg: dict, item: str) -> dict:
-    key, sep, raw = item.partition("=")
-    if not sep:
-        raise ValueError(f"--set: expected section.key=VALUE, got {item!r}")
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    update: dict = {}
-    node = update
-    parts = key.split(".")
-    for p in parts[:-1]:
-        node = node.setdefault(p, {})
-    node[parts[-1]] = value
-    return _merge_checked(cfg, update)
+    """``section.key=VALUE`` (JSON value) applied to a copy of ``cfg``, then checked against the defaults."""
+    out = copy.deepcopy(cfg)
+    training.apply_override(out, item)
+    return _merge_checked(DEFAULT, out)
 
 
 def load_config(argv: list[str] | None = None) -> dict:
