@@ -16,6 +16,22 @@ public ``titok_ll32_vae_c16`` checkpoint so that ``codec_titok.py`` can load it)
 
 ``G = image_size // patch_size``. The blocks are pre-LN transformer blocks (``ln_1``, fused
 ``qkv``, ``proj``, ``ln_2``, ``mlp.c_fc``, GELU, ``mlp.c_proj``), as CLIP/TiTok.
+
+Local token mixing (``CodecConfig.local_mixing``, on in the ``tiny`` preset, off in ``paper`` and
+in everything loaded from TiTok): two extra learned per-channel mixing tensors,
+``encoder.latent_mixing [K, G*G, W]`` and ``decoder.mask_mixing [G*G, K, W_dec]``. Before
+``ln_pre``, channel c of latent token k adds ``sum_p latent_mixing[k, p, c] * patch_embedding[p, c]``
+and channel c of mask token p adds ``sum_k mask_mixing[p, k, c] * decoder_embed(z)[k, c]``. Both
+start as normalised Gaussian weights between the patch grid and an r x c arrangement of the K
+latents (``locality_weights``), each channel centred at its own jittered sub-position of the
+latent's cell, so at initialisation the codec is a local-pooling autoencoder and
+the latents carry image content from the first step. Without it a 1-D tokenizer first settles on
+the dataset-mean image: the K latent queries see only the global average of the patches and the
+identical mask tokens only a position-independent mix of the latents; position-specific routing has
+to be learned through attention, a second-order effect. Measured on transfer_cube at 96 px: 400
+steps without the mixing stay at the mean image (16 dB, decoder insensitive to its latents); with it
+they reach 21 dB. The matrices are ordinary parameters: attention can still move any information
+into any latent, and the latents stay a 1-D sequence.
 """
 
 from __future__ import annotations
@@ -45,6 +61,8 @@ __all__ = [
     "codec_fingerprint",
     "PosteriorMean",
     "open_latent_cache",
+    "locality_weights",
+    "latent_grid",
 ]
 
 
@@ -75,6 +93,9 @@ class CodecConfig:
     latent_tokens: int = 32  # K (64 = capacity variant)
     latent_dim: int = 16  # d_v, channels per latent token
     mlp_ratio: float = 4.0
+    local_mixing: bool = False  # the locality-initialised token-mixing shortcut (module docstring)
+    local_mixing_sigma: float = 0.35  # its initial Gaussian width, in latent-grid cells
+    local_mixing_jitter: float = 1.0  # spread of the per-channel centre offsets at init, in cells
 
     def __post_init__(self) -> None:
         ints = ("image_size", "patch_size", "width", "depth", "heads", "decoder_width",
@@ -85,6 +106,14 @@ class CodecConfig:
                 raise TypeError(f"CodecConfig.{name}: expected an int, got {value!r} ({type(value).__name__})")
             if value < 1:
                 raise ValueError(f"CodecConfig.{name}: expected a positive int, got {value}")
+        if not isinstance(self.local_mixing, bool):
+            raise TypeError(f"CodecConfig.local_mixing: expected a bool, got {self.local_mixing!r}")
+        sigma = self.local_mixing_sigma
+        if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma <= 0:
+            raise ValueError(f"CodecConfig.local_mixing_sigma: expected a finite number > 0, got {sigma!r}")
+        jitter = self.local_mixing_jitter
+        if isinstance(jitter, bool) or not isinstance(jitter, (int, float)) or not math.isfinite(jitter) or jitter < 0:
+            raise ValueError(f"CodecConfig.local_mixing_jitter: expected a finite number >= 0, got {jitter!r}")
         ratio = self.mlp_ratio
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not math.isfinite(ratio) or ratio <= 0:
             raise ValueError(f"CodecConfig.mlp_ratio: expected a finite number > 0, got {ratio!r}")
@@ -104,7 +133,7 @@ class CodecConfig:
     @classmethod
     def tiny(cls, **overrides) -> "CodecConfig":
         return cls(**{**dict(image_size=96, patch_size=8, width=128, depth=4, heads=4, decoder_width=128,
-                             decoder_depth=4, decoder_heads=4), **overrides})
+                             decoder_depth=4, decoder_heads=4, local_mixing=True), **overrides})
 
     @classmethod
     def paper(cls, **overrides) -> "CodecConfig":
@@ -172,6 +201,42 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
 
+def latent_grid(K: int) -> tuple[int, int]:
+    """The r x c arrangement of K latents used by :func:`locality_weights`: r = the largest divisor
+    of K not above sqrt(K) (K=32 -> 4 x 8, K=64 -> 8 x 8)."""
+    r = max(d for d in range(1, math.isqrt(K) + 1) if K % d == 0)
+    return r, K // r
+
+
+def locality_weights(grid: int, latents: int, sigma: float, dim: int,
+                     offsets: torch.Tensor | None = None) -> torch.Tensor:
+    """Gaussian affinities ``[grid*grid, latents]`` between the patch grid (row-major) and the
+    latents laid out on :func:`latent_grid`, both over the unit square, normalised to sum to 1 over
+    ``dim`` (0: each latent's weights over the patches; 1: each patch's weights over the latents).
+    Distances are in latent-grid cells, ``sigma`` is the Gaussian width in cells.
+
+    ``offsets [C, 2]`` (in cells, (row, col)) gives one affinity map per channel, each latent's
+    centre shifted by that channel's offset: ``[grid*grid, latents, C]``."""
+    r, c = latent_grid(latents)
+    centers = lambda n: (torch.arange(n, dtype=torch.float64) + 0.5) / n  # noqa: E731
+    py, px = torch.meshgrid(centers(grid), centers(grid), indexing="ij")
+    ly, lx = torch.meshgrid(centers(r), centers(c), indexing="ij")
+    dy = (py.reshape(-1, 1) - ly.reshape(1, -1)) * r  # [P, K] in cells
+    dx = (px.reshape(-1, 1) - lx.reshape(1, -1)) * c
+    if offsets is not None:
+        off = offsets.to(torch.float64)
+        dy, dx = dy[..., None] - off[:, 0], dx[..., None] - off[:, 1]  # [P, K, C]
+    return torch.softmax(-(dy ** 2 + dx ** 2) / (2 * sigma ** 2), dim=dim).float()  # no 0/0 for small sigma
+
+
+def _mixing_init(cfg: "CodecConfig", channels: int, dim: int) -> torch.Tensor:
+    """The local-mixing matrix at init: ``[G*G, K, channels]``, each channel's latent centres
+    jittered uniformly within +-jitter/2 cells (a different sub-position of the cell per channel,
+    so the pooled channels keep where in the cell the content was, as a conv kernel's taps do)."""
+    offsets = (torch.rand(channels, 2) - 0.5) * cfg.local_mixing_jitter
+    return locality_weights(cfg.grid_size, cfg.latent_tokens, cfg.local_mixing_sigma, dim, offsets)
+
+
 def _embedding(*shape: int) -> nn.Parameter:
     # TiTok's init for learned tokens/embeddings: N(0, width^-1/2)
     return nn.Parameter(shape[-1] ** -0.5 * torch.randn(*shape))
@@ -192,13 +257,18 @@ class Encoder(nn.Module):
         self.blocks = nn.ModuleList(Block(W, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
         self.ln_post = nn.LayerNorm(W)
         self.head = nn.Linear(W, 2 * cfg.latent_dim)  # -> [mean | logvar]
+        self.latent_mixing = None  # [K, G*G, W]: per channel, sums to 1 over the patches at init (local_mixing)
+        if cfg.local_mixing:
+            self.latent_mixing = nn.Parameter(_mixing_init(cfg, W, dim=0).permute(1, 0, 2).contiguous())
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B = x.shape[0]
         x = self.patch_embed(x).flatten(2).transpose(1, 2)  # [B, G*G, W]
+        z = (self.latent_tokens + self.latent_token_positional_embedding).expand(B, -1, -1).to(x.dtype)
+        if self.latent_mixing is not None:
+            z = z + torch.einsum("kpc,bpc->bkc", self.latent_mixing.to(x.dtype), x)  # each latent pools its region
         x = torch.cat([self.class_embedding.expand(B, -1, -1).to(x.dtype), x], dim=1)  # [B, 1+G*G, W]
         x = x + self.positional_embedding.to(x.dtype)
-        z = (self.latent_tokens + self.latent_token_positional_embedding).expand(B, -1, -1).to(x.dtype)
         x = torch.cat([x, z], dim=1)  # [B, 1+G*G+K, W]
         x = self.ln_pre(x)
         for block in self.blocks:
@@ -225,12 +295,19 @@ class Decoder(nn.Module):
         self.ln_post = nn.LayerNorm(W)
         self.pixel_head = nn.Linear(W, p * p * 3)  # token -> one patch, channels ordered (p1, p2, c)
         self.conv_out = nn.Conv2d(3, 3, kernel_size=3, padding=1)  # small smoothing head across patch seams
+        self.mask_mixing = None  # [G*G, K, W]: per channel, sums to 1 over the latents at init (local_mixing)
+        if cfg.local_mixing:
+            self.mask_mixing = nn.Parameter(_mixing_init(cfg, W, dim=1))
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         B, G, p = z.shape[0], self.grid, self.patch
-        z = self.decoder_embed(z) + self.latent_token_positional_embedding.to(z.dtype)  # [B, K, W]
+        e = self.decoder_embed(z)  # [B, K, W]
+        dtype = z.dtype
+        z = e + self.latent_token_positional_embedding.to(dtype)
         m = torch.cat([self.class_embedding[None], self.mask_token.expand(1, G * G, -1)], dim=1)  # [1, 1+G*G, W]
-        m = (m + self.positional_embedding).expand(B, -1, -1).to(z.dtype)
+        m = (m + self.positional_embedding).expand(B, -1, -1).to(dtype)
+        if self.mask_mixing is not None:  # each mask token adds a mix of the latents near it
+            m = torch.cat([m[:, :1], m[:, 1:] + torch.einsum("pkc,bkc->bpc", self.mask_mixing.to(e.dtype), e)], dim=1)
         x = self.ln_pre(torch.cat([m, z], dim=1))  # [B, 1+G*G+K, W]
         for block in self.blocks:
             x = block(x)
@@ -291,7 +368,16 @@ class TiTokVAE(nn.Module):
         # latent is unit noise around a mean of std ~0.2, the decoder sees no signal and settles on the
         # dataset-mean image (observed: 16 dB after 850 steps on transfer_cube). The KL term (tiny
         # weight) is free to raise the std later.
+        # Unit-gain init (std fan_in^-1/2 instead of 0.02) of the four projections between pixels,
+        # tokens and latents, and an identity conv_out: with 0.02 each of them scales the image
+        # content on its way to the latents and back by ~0.1-0.3, the content drowns in the
+        # positional embeddings at each LayerNorm and the decoder starts blind to its latents.
+        for layer in (self.encoder.patch_embed, self.encoder.head, self.decoder.decoder_embed,
+                      self.decoder.pixel_head):
+            nn.init.normal_(layer.weight, std=layer.weight[0].numel() ** -0.5)
         with torch.no_grad():
+            self.decoder.conv_out.weight.zero_()
+            self.decoder.conv_out.weight[torch.arange(3), torch.arange(3), 1, 1] = 1.0
             self.encoder.head.bias[config.latent_dim:] = INIT_LOGVAR
 
     @staticmethod

@@ -160,7 +160,14 @@ def titok_to_codec_state_dict(state: dict[str, torch.Tensor], model: TiTokVAE) -
 
 
 def codec_to_titok_state_dict(model: TiTokVAE) -> dict[str, torch.Tensor]:
-    """The inverse mapping: ``model``'s weights in TiTok's key layout (for export and tests)."""
+    """The inverse mapping: ``model``'s weights in TiTok's key layout (for export and tests).
+
+    A codec with ``config.local_mixing`` has two matrices TiTok's layout has no place for; it is
+    refused rather than exported without them."""
+    if model.config.local_mixing:
+        raise ValueError("codec_to_titok_state_dict: config.local_mixing=True adds encoder.latent_mixing and "
+                         "decoder.mask_mixing, which the TiTok layout has no keys for; expected a codec "
+                         "with local_mixing=False (e.g. CodecConfig.paper())")
     ours = model.state_dict()
     to_theirs = {v: k for k, v in _BLOCK_RENAME.items()}
     flat = {v.partition(":")[0]: (k, v.endswith(":1x1")) for k, v in _FLAT.items()}

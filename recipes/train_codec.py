@@ -92,7 +92,7 @@ class OptimConfig:
 
 @dataclass
 class TrainSection:
-    batch_size: int = 32
+    batch_size: int = 16                 # 16 beat 32 per CPU-minute on transfer_cube (more updates)
     max_steps: int = 5000
     time_limit_min: float | None = None
     bf16: bool = False                   # bf16 autocast (CPU or CUDA)
@@ -106,6 +106,8 @@ class TrainSection:
     # CPU flash-attention backward in bf16 is ~5x slower than fp32's; PyTorch's default choice
     # otherwise, incl. evaluation, where bf16 flash attention is the fastest) | "default" | "math"
     sdpa_backend: str = "auto"
+    compile: bool = False                # torch.compile the training forward (CPU: ~1.35x faster
+                                         # steps for the tiny codec in bf16, after ~1 min of compiling)
 
 
 @dataclass
@@ -445,11 +447,12 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
     terms, evals, ckpt, seen, t_seen = {}, {}, None, 0, time.perf_counter()
     seen_log, t_log = 0, t_seen
     model.train()
+    forward = torch.compile(model) if cfg.train.compile else model  # shares the parameters
     bar = tqdm(total=cfg.train.max_steps, initial=step, desc="train codec", unit="step")
     while step < cfg.train.max_steps and time.perf_counter() < deadline:
         images = batches.next().to(cfg.train.device)
         with autocast(cfg.train.device, cfg.train.bf16, cfg.train.sdpa_backend):
-            out_d = model(images, sample=cfg.loss.sample_latents)  # backward: the same kernels
+            out_d = forward(images, sample=cfg.loss.sample_latents)  # backward: the same kernels
         loss, terms = loss_fn(out_d, images)  # loss terms in fp32
         opt.zero_grad(set_to_none=True)
         loss.backward()

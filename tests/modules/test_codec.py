@@ -29,6 +29,11 @@ def small_config(**overrides) -> CodecConfig:
     return CodecConfig.tiny(**{**SMALL, **overrides})
 
 
+def titok_config(**overrides) -> CodecConfig:
+    """small_config without the local-mixing matrices: the TiTok key layout."""
+    return small_config(**{"local_mixing": False, **overrides})
+
+
 def randomize(model: nn.Module, seed: int = 0) -> nn.Module:
     """Non-zero everything (the zero-init projections would hide attention bugs)."""
     g = torch.Generator().manual_seed(seed)
@@ -194,6 +199,61 @@ def test_bad_latents():
 # ---------------------------------------------------------------------------------------------- training
 
 
+def test_latent_grid_and_locality_weights():
+    from pact_rl.modules.codec import latent_grid, locality_weights
+
+    assert latent_grid(32) == (4, 8) and latent_grid(64) == (8, 8) and latent_grid(7) == (1, 7)
+    w = locality_weights(12, 32, 0.5, dim=1)
+    assert w.shape == (144, 32) and (w >= 0).all() and torch.allclose(w.sum(1), torch.ones(144))
+    assert torch.allclose(locality_weights(12, 32, 0.5, dim=0).sum(0), torch.ones(32))
+    assert torch.isfinite(locality_weights(12, 32, 1e-3, dim=0)).all()  # no 0/0 for a tiny sigma
+    per_channel = locality_weights(12, 32, 0.5, dim=1, offsets=torch.tensor([[0.0, 0.0], [0.5, -0.5]]))
+    assert per_channel.shape == (144, 32, 2) and torch.allclose(per_channel[..., 0], w)
+    # patch (0, 0) (top-left) is nearest to latent 0 (top-left cell); the bottom-right patch to the last
+    assert w[0].argmax() == 0 and w[-1].argmax() == 31
+    # latent (row 1, col 2) of the 4x8 grid covers patch rows 3-5 and cols 3-4 of the 12x12 grid
+    assert w[:, 1 * 8 + 2].argmax().item() in {r * 12 + c for r in (3, 4, 5) for c in (3, 4)}
+
+
+def test_local_mixing_init_is_normalised_and_configurable():
+    cfg = small_config()  # 4x4 patch grid, 8 latents (2x4)
+    assert cfg.local_mixing and CodecConfig.tiny().local_mixing and not CodecConfig.paper().local_mixing
+    model = TiTokVAE(cfg)
+    enc, dec = model.encoder.latent_mixing, model.decoder.mask_mixing
+    assert enc.shape == (8, 16, 64) and dec.shape == (16, 8, 64)  # [K, P, W], [P, K, W_dec]
+    assert torch.allclose(enc.sum(1), torch.ones(8, 64)) and torch.allclose(dec.sum(1), torch.ones(16, 64))
+    assert not torch.allclose(enc[..., 0], enc[..., 1])  # channels are centred at different sub-positions
+    flat = TiTokVAE(small_config(local_mixing_jitter=0.0)).encoder.latent_mixing
+    assert torch.allclose(flat[..., 0], flat[..., 1])
+    sharp = TiTokVAE(small_config(local_mixing_sigma=0.1, local_mixing_jitter=0.0)).encoder.latent_mixing
+    assert sharp.max() > flat.max()  # a narrower Gaussian concentrates each latent on fewer patches
+    off = TiTokVAE(titok_config())
+    assert off.encoder.latent_mixing is None and off.decoder.mask_mixing is None
+    assert set(model.state_dict()) - set(off.state_dict()) == {"encoder.latent_mixing", "decoder.mask_mixing"}
+    with pytest.raises(ValueError, match="local_mixing_sigma: expected a finite number > 0, got 0"):
+        small_config(local_mixing_sigma=0)
+    with pytest.raises(ValueError, match="local_mixing_jitter: expected a finite number >= 0, got -1"):
+        small_config(local_mixing_jitter=-1)
+    with pytest.raises(TypeError, match="local_mixing: expected a bool, got 1"):
+        small_config(local_mixing=1)
+
+
+def test_local_mixing_latents_carry_image_content_at_init():
+    """At initialisation the residual blocks are the identity (zero-init output projections), so
+    without local mixing the latent tokens never see the image: every image gets the same latents
+    and the same reconstruction. With it, the latents and reconstructions differ per image."""
+    torch.manual_seed(0)
+    x = frames(4)
+    with torch.no_grad():
+        mean_off, _ = TiTokVAE(titok_config()).eval().encode(x)
+        model = TiTokVAE(small_config()).eval()
+        mean_on, _ = model.encode(x)
+        rec = model.decode(mean_on)
+    assert (mean_off - mean_off[:1]).abs().max() < 1e-5
+    assert (mean_on - mean_on[:1]).abs().amax(dim=(1, 2))[1:].min() > 1e-3
+    assert (rec - rec[:1]).abs().amax(dim=(1, 2, 3))[1:].min() > 1e-4
+
+
 def test_tiny_codec_overfits_a_handful_of_frames():
     """4 frames, deterministic AE path, 600 AdamW steps (lr 1e-3): pixel MSE < 0.005 (in [0,1]
     units, PSNR > 23 dB) and < 1/4 of the predict-the-mean-frame baseline (~0.018). ~8 s on 1 thread."""
@@ -350,7 +410,7 @@ def reference_titok(sd, cfg, images):
 
 @pytest.mark.parametrize("suffix", [".bin", ".safetensors"])
 def test_titok_loader_matches_reference(tmp_path, suffix):
-    cfg = small_config(heads=2, decoder_heads=4)
+    cfg = titok_config(heads=2, decoder_heads=4)
     sd = titok_state_dict(cfg)
     path = tmp_path / f"titok{suffix}"
     if suffix == ".bin":
@@ -373,9 +433,9 @@ def test_titok_loader_matches_reference(tmp_path, suffix):
 def test_titok_export_round_trip(tmp_path):
     from pact_rl.modules.codec_titok import codec_to_titok_state_dict
 
-    model = randomize(TiTokVAE(small_config())).eval()
+    model = randomize(TiTokVAE(titok_config())).eval()
     sd = codec_to_titok_state_dict(model)
-    assert set(sd) == set(titok_state_dict(small_config()))
+    assert set(sd) == set(titok_state_dict(titok_config()))
     torch.save(sd, tmp_path / "export.bin")
     loaded = load_titok_checkpoint(tmp_path / "export.bin", config=model.config)
     assert all(p.requires_grad and p.device.type == "cpu" for p in loaded.parameters())
@@ -385,14 +445,14 @@ def test_titok_export_round_trip(tmp_path):
 
 
 def test_titok_loader_infers_config(tmp_path):
-    cfg = small_config(width=128, heads=2, decoder_width=64, decoder_heads=1, depth=1, latent_tokens=4)
+    cfg = titok_config(width=128, heads=2, decoder_width=64, decoder_heads=1, depth=1, latent_tokens=4)
     torch.save({"state_dict": {"module." + k: v for k, v in titok_state_dict(cfg).items()}}, tmp_path / "t.bin")
     model = load_titok_checkpoint(tmp_path / "t.bin")  # heads inferred as width // 64
     assert model.config == cfg
 
 
 def test_titok_loader_unknown_and_missing_keys(tmp_path):
-    cfg = small_config()
+    cfg = titok_config()
     sd = titok_state_dict(cfg)
     del sd["decoder.mask_token"], sd["encoder.transformer.1.mlp.c_fc.bias"]
     sd["decoder.ffn.2.weight"] = torch.zeros(4)  # e.g. a legacy (VQ-GAN-proxy) head
@@ -406,16 +466,29 @@ def test_titok_loader_unknown_and_missing_keys(tmp_path):
 
 
 def test_titok_loader_shape_mismatch(tmp_path):
-    sd = titok_state_dict(small_config())
+    sd = titok_state_dict(titok_config())
     torch.save(sd, tmp_path / "t.bin")
     with pytest.raises(ValueError, match=r"shape mismatches.*latent_tokens \[8, 64\] -> encoder.latent_tokens "
                                          r"expects \[32, 64\]"):
-        load_titok_checkpoint(tmp_path / "t.bin", config=small_config(latent_tokens=32))
+        load_titok_checkpoint(tmp_path / "t.bin", config=titok_config(latent_tokens=32))
 
 
 def test_titok_loader_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="local file"):
         load_titok_checkpoint(tmp_path / "absent.bin")
+
+
+def test_titok_export_refuses_local_mixing():
+    from pact_rl.modules.codec_titok import codec_to_titok_state_dict
+
+    with pytest.raises(ValueError, match="local_mixing=True.*latent_mixing.*mask_mixing"):
+        codec_to_titok_state_dict(TiTokVAE(small_config()))
+
+
+def test_titok_loader_lists_local_mixing_as_missing(tmp_path):
+    torch.save(titok_state_dict(titok_config()), tmp_path / "t.bin")
+    with pytest.raises(ValueError, match=r"missing keys.*decoder\.mask_mixing.*encoder\.latent_mixing"):
+        load_titok_checkpoint(tmp_path / "t.bin", config=small_config())
 
 
 def test_paper_preset_matches_titok_layout():
