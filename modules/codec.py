@@ -28,10 +28,12 @@ latent's cell, so at initialisation the codec is a local-pooling autoencoder and
 the latents carry image content from the first step. Without it a 1-D tokenizer first settles on
 the dataset-mean image: the K latent queries see only the global average of the patches and the
 identical mask tokens only a position-independent mix of the latents; position-specific routing has
-to be learned through attention, a second-order effect. Measured on transfer_cube at 96 px: 400
-steps without the mixing stay at the mean image (16 dB, decoder insensitive to its latents); with it
-they reach 21 dB. The matrices are ordinary parameters: attention can still move any information
-into any latent, and the latents stay a 1-D sequence.
+to be learned through attention, a second-order effect. Measured on transfer_cube clean (3 cameras,
+96 px, K = 32, batch 32, held-out PSNR): without mixing, 16.0 dB after 200-500 steps, with a decoder
+that ignores its latents; at step 500 with the unit-gain init below, 21.1 dB with one mixing
+weight shared by all channels and 22.4 dB with the per-channel jittered weights. The tensors are ordinary
+parameters: attention can still move any information into any latent, and the latents stay a 1-D
+sequence.
 """
 
 from __future__ import annotations

@@ -64,11 +64,14 @@ def ssim(x: torch.Tensor, y: torch.Tensor, data_range: float = 1.0, window_size:
         return F.conv2d(F.conv2d(t, gh, groups=c), gw, groups=c)
 
     c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
-    mx, my = blur(x), blur(y)
-    sxx = blur(x * x) - mx * mx
-    syy = blur(y * y) - my * my
-    sxy = blur(x * y) - mx * my
-    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    # float32 even under autocast: in bf16 the variances E[x^2] - E[x]^2 cancel to <= 0 on flat
+    # regions and the ratio below becomes inf
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        mx, my = blur(x), blur(y)
+        sxx = blur(x * x) - mx * mx
+        syy = blur(y * y) - my * my
+        sxy = blur(x * y) - mx * my
+        s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
     return s.flatten(1).mean(1)
 
 

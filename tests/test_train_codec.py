@@ -82,6 +82,20 @@ def test_ssim_known_answers():
     assert torch.isfinite(y.grad).all() and y.grad.abs().sum() > 0
 
 
+def test_ssim_is_float32_under_bf16_autocast():
+    """Flat images: in bf16 the variances cancel to <= 0 and SSIM came out inf; it is computed in
+    float32 whatever the autocast state or the input dtype."""
+    g = torch.Generator().manual_seed(2)
+    x = torch.full((2, 3, 24, 24), 0.4) + 0.002 * torch.rand(2, 3, 24, 24, generator=g)
+    y = x + 0.01 * torch.rand(2, 3, 24, 24, generator=g)
+    ref = ssim(x, y)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        under = ssim(x, y)
+    assert under.dtype == torch.float32 and torch.allclose(under, ref, atol=1e-6)
+    low = ssim(x.bfloat16(), y.bfloat16())
+    assert torch.isfinite(low).all() and low.dtype == torch.float32
+
+
 # ------------------------------------------------------------------------------------- config
 def test_config_file_matches_dataclass(train_codec):
     on_file = json.loads((RECIPES / "train_codec.json").read_text())
