@@ -304,13 +304,13 @@ class Decoder(nn.Module):
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         B, G, p = z.shape[0], self.grid, self.patch
         e = self.decoder_embed(z)  # [B, K, W]
-        dtype = z.dtype
-        z = e + self.latent_token_positional_embedding.to(dtype)
-        m = torch.cat([self.class_embedding[None], self.mask_token.expand(1, G * G, -1)], dim=1)  # [1, 1+G*G, W]
-        m = (m + self.positional_embedding).expand(B, -1, -1).to(dtype)
+        latents = e + self.latent_token_positional_embedding.to(z.dtype)
+        cls = self.class_embedding[None] + self.positional_embedding[:1]  # [1, 1, W]
+        mask = self.mask_token + self.positional_embedding[1:]  # [1, G*G, W]
+        cls, mask = cls.expand(B, -1, -1).to(z.dtype), mask.expand(B, -1, -1).to(z.dtype)
         if self.mask_mixing is not None:  # each mask token adds a mix of the latents near it
-            m = torch.cat([m[:, :1], m[:, 1:] + torch.einsum("pkc,bkc->bpc", self.mask_mixing.to(e.dtype), e)], dim=1)
-        x = self.ln_pre(torch.cat([m, z], dim=1))  # [B, 1+G*G+K, W]
+            mask = mask + torch.einsum("pkc,bkc->bpc", self.mask_mixing.to(e.dtype), e)
+        x = self.ln_pre(torch.cat([cls, mask, latents], dim=1))  # [B, 1+G*G+K, W]
         for block in self.blocks:
             x = block(x)
         x = self.pixel_head(self.ln_post(x[:, 1:1 + G * G]))  # [B, G*G, p*p*3]
