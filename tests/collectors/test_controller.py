@@ -1,6 +1,7 @@
 """The PR controller against a table computed by hand from the paper's equation.
 
-β = min_h b_h (b = ∞ for A; None / out of range → 4 for R/U); k = 4·Σ_i Π_{j≤i} 1[r_4j = A, 4j < β].
+β = min_h b_h (b = ∞ for A; None / missing / out of range / non-int → 4 for R/U);
+k = 4·Σ_i Π_{j≤i} 1[r_4j = A, 4j < β].
 """
 
 import numpy as np
@@ -62,6 +63,52 @@ def test_hand_table(statuses, blocked, k):
     assert select_prefix(seq, list(blocked)) == k
     assert select_prefix(dict(zip((4, 8, 12, 16), seq)), dict(zip((4, 8, 12, 16), blocked))) == k
     assert select_prefix(tuple(seq), tuple(blocked)) == k
+    # the partial mapping: only the entries that are not None (a missing entry counts as None) ...
+    partial = {h: b for h, b in zip((4, 8, 12, 16), blocked) if b is not None}
+    assert select_prefix(seq, partial) == k
+    # ... and only the R/U entries (blocked is ignored for A, so dropping the A entries changes nothing)
+    ru_only = {h: b for h, s, b in zip((4, 8, 12, 16), seq, blocked) if s != "A" and b is not None}
+    assert select_prefix(dict(zip((4, 8, 12, 16), seq)), ru_only) == k
+
+
+# The partial-mapping forms, each worked out by hand: statuses, blocked mapping, k.
+PARTIAL = [
+    ("AAAA", {}, 16),  # all approved: nothing to give
+    ("AARA", {12: 12}, 8),  # only the R entry: β = 12
+    ("AARA", {}, 0),  # the R at 12 without an entry counts as blocked at 4
+    ("AARR", {12: 12}, 0),  # the 16-review has no entry → 4
+    ("AARR", {12: 12, 16: 16}, 8),
+    ("AAAR", {16: 16}, 12),
+    ("AAAU", {16: 12}, 8),
+    ("ARAA", {8: 8}, 4),
+    ("RAAA", {4: 4}, 0),
+    ("AAAA", {4: 4, 8: 8}, 16),  # entries for A are ignored
+    ("AARA", {4: 4, 12: 12}, 8),  # the A at 4 gives 4: ignored
+    ("AARA", {12: None}, 0),  # explicit None = unclear = 4
+    ("AARA", {12: 16}, 0),  # explicit value outside P ∩ [4, h] counts as 4
+    ("AARA", {12: 6}, 0),  # not a checkpoint
+    ("AARA", {12: "12"}, 0),  # a non-int counts as 4
+    ("AARA", {12: 12.0}, 0),
+    ("AARA", {12: True}, 0),
+    ("AARA", {np.int64(12): np.int64(12)}, 8),  # numpy ints are ints
+]
+
+
+@pytest.mark.parametrize("statuses,blocked,k", PARTIAL)
+def test_partial_blocked_table(statuses, blocked, k):
+    assert select_prefix(list(statuses), blocked) == k
+    assert select_prefix(dict(zip((4, 8, 12, 16), statuses)), blocked) == k
+
+
+@pytest.mark.parametrize("blocked,match", [
+    ({20: 4}, r"blocked: expected keys among the checkpoints \[4, 8, 12, 16\].*unexpected \[20\]"),
+    ({12: 12, 0: 4}, r"unexpected \[0\]"),
+    ({"12": 12}, r"unexpected \['12'\]"),
+    ({12.5: 12}, r"unexpected \[12.5\]"),
+])
+def test_partial_blocked_keys_outside_the_checkpoints_raise(blocked, match):
+    with pytest.raises(ValueError, match=match):
+        select_prefix(list("AARA"), blocked)
 
 
 def test_blocked_none_means_all_unclear():
@@ -90,7 +137,9 @@ def test_invalid_statuses_raise(statuses, match):
 def test_invalid_containers_raise():
     with pytest.raises(TypeError, match="statuses"):
         select_prefix("AAAA", None)
-    with pytest.raises(ValueError, match=r"blocked: .*missing \[4\]"):
-        select_prefix(list("AAAA"), {8: None, 12: None, 16: None})
+    with pytest.raises(TypeError, match="blocked: expected a mapping"):
+        select_prefix(list("AAAA"), "4")
+    with pytest.raises(TypeError, match="blocked: expected a mapping"):
+        select_prefix(list("AAAA"), 4)
     with pytest.raises(ValueError, match="blocked: expected 4 values"):
         select_prefix(list("AAAA"), [None])
