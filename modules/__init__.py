@@ -29,6 +29,6 @@ _EXPORTS = {
     "flow": ("FlowConfig", "FlowTransformer", "PositionLayout", "position_layout", "attention_mask",
              "FlowMatchingLoss", "JointFlowSampler", "euler_integrate", "save_flow", "load_flow"),
     "reviewers": ("VLMReviewer", "ReplayReviewer"),
-    "actor": ("PactWAMPolicy", "history_transform", "load_policy"),
+    "actor": ("PactWAMPolicy", "history_transform", "save_policy", "load_policy"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

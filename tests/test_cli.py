@@ -13,7 +13,7 @@ from pact_rl.envs.experts.evaluate import wilson_interval
 def test_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "pact_rl.cli", "--help"], capture_output=True,
                          text=True, check=True).stdout
-    for sub in ("demo", "experts", "tasks"):
+    for sub in ("demo", "experts", "collect", "dataset", "tasks", "evaluate", "diagnose-review"):
         assert sub in out
 
 
