@@ -3,8 +3,9 @@
 Where things live (``pact_rl.collectors.<file>``):
 
 * ``controller``  — ``select_prefix``, the exact PR controller (k from the four statuses);
-* ``review``      — the reviewer interface (``Reviewer``, ``ReviewRequest``, ``ReviewAnswer``) and
-  ``review_proposal`` (four parallel reviews, one deadline, veto-at-4 cancellation, faults);
+* ``review``      — the reviewer interface (``Reviewer``, ``ReviewRequest``, ``ReviewAnswer``,
+  ``CancelToken``) and ``review_proposal`` (four parallel reviews, each on its own thread with its
+  own deadline, veto-at-4 cancellation, faults);
 * ``planner``     — ``ProposalReviewPlanner`` / ``FixedHorizonPlanner`` (propose, review, resample);
 * ``execution``   — ``make_executor`` (full / Fixed-12 / Fixed-6 / PR on ``MultiStepActorWrapper``),
   ``AbortOnFlag``, primers, ``make_batched_env``;
@@ -14,7 +15,9 @@ Where things live (``pact_rl.collectors.<file>``):
 * ``diagnostics`` — saved proposals and the FA/FR review diagnostics.
 
 The reviewers themselves (``VLMReviewer``, ``ReplayReviewer``) are TensorDict-side modules in
-``pact_rl.modules.reviewers``. Names are imported lazily on first use.
+``pact_rl.modules.reviewers``. Names are imported lazily on first use; ``pact_rl.collectors.evaluate``
+is the function even after its submodule was imported (reach the module by ``from
+pact_rl.collectors.evaluate import ...`` or ``importlib.import_module``).
 """
 
 from __future__ import annotations
@@ -23,7 +26,8 @@ from pact_rl._lazy import lazy_exports
 
 _EXPORTS = {
     "controller": ("select_prefix", "CHECKPOINTS"),
-    "review": ("Reviewer", "ReviewRequest", "ReviewAnswer", "ReviewFault", "ProposalReview", "review_proposal"),
+    "review": ("Reviewer", "ReviewRequest", "ReviewAnswer", "ReviewFault", "ProposalReview", "CancelToken",
+               "review_proposal"),
     "planner": ("ProposalReviewPlanner", "FixedHorizonPlanner"),
     "execution": ("make_executor", "make_batched_env", "make_worker_env", "AbortOnFlag", "AbortableEnv",
                   "ApprovedPrefixActorWrapper", "executor_primer"),

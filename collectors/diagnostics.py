@@ -19,7 +19,6 @@ vouched for, so it is not qualified: every prefix is one or the other, as in the
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -140,7 +139,7 @@ def load_proposals(directory) -> list[SavedProposal]:
 
 
 def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, *, deadline_s: float = 30.0,
-                    executor: cf.Executor | None = None, progress=None) -> dict:
+                    progress=None) -> dict:
     """FA and FR of ``reviewer`` + the controller under each reviewer-input condition.
 
     The paper's definition (§IV, Proposal review): "FA/FR evaluate the four reviews and controller
@@ -161,7 +160,7 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
         reviewer: any :class:`Reviewer`; privileged facts are passed along (the replay reviewer
             needs them, others ignore them).
         conditions: a subset of ``("previews", "current_only", "copied_current")``.
-        deadline_s, executor: as :func:`review_proposal`.
+        deadline_s: the deadline of each request, as :func:`review_proposal`.
         progress: optional callable ``(done, total)``.
 
     Returns:
@@ -180,21 +179,15 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
     proposals = list(proposals)
     if not proposals:
         raise ValueError("proposals: expected at least one saved proposal, got none")
-    own = executor is None
-    pool = cf.ThreadPoolExecutor(max_workers=len(CHECKPOINTS)) if own else executor
     reviews: dict[str, list] = {c: [] for c in conditions}
     total = len(proposals) * len(conditions)
-    try:
-        for i, p in enumerate(proposals):
-            for j, c in enumerate(conditions):
-                reviews[c].append(review_proposal(reviewer, instruction=p.instruction, current=p.current,
-                                                  previews=p.previews, inputs=c, privileged=p.privileged,
-                                                  deadline_s=deadline_s, executor=pool))
-                if progress is not None:
-                    progress(i * len(conditions) + j + 1, total)
-    finally:
-        if own:
-            pool.shutdown(wait=False, cancel_futures=True)
+    for i, p in enumerate(proposals):
+        for j, c in enumerate(conditions):
+            reviews[c].append(review_proposal(reviewer, instruction=p.instruction, current=p.current,
+                                              previews=p.previews, inputs=c, privileged=p.privileged,
+                                              deadline_s=deadline_s))
+            if progress is not None:
+                progress(i * len(conditions) + j + 1, total)
     valid = [i for i in range(len(proposals)) if all(reviews[c][i].exception is None for c in conditions)]
     failed = sum(not proposals[i].qualified(h) for i in valid for h in CHECKPOINTS)
     qualified = len(valid) * len(CHECKPOINTS) - failed
@@ -300,6 +293,8 @@ def make_expert_proposals(task: str, out_dir, *, n: int, seed: int = 0, noise_st
 
 def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
     """Register ``diagnose-review`` on an ``argparse`` subparsers object."""
+    from pact_rl.cli import _option  # KEY=VALUE (JSON value), as ``pact-rl evaluate --proposer-option``
+
     p = sub.add_parser("diagnose-review", help="FA/FR of a reviewer on saved proposals with replay labels, "
                                                "per reviewer-input condition")
     p.add_argument("proposals_dir", metavar="PROPOSALS_DIR", help="directory of proposal_*.npz files")
@@ -308,8 +303,13 @@ def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="vlm: model name")
     p.add_argument("--api-key-env", default="OPENAI_API_KEY",
                    help="vlm: environment variable holding the API key; 'none' for a server without keys")
-    p.add_argument("--timeout-s", type=float, default=60.0, help="vlm: per-request socket timeout")
-    p.add_argument("--deadline-s", type=float, default=120.0, help="deadline of the four requests of a proposal")
+    p.add_argument("--timeout-s", type=float, default=None,
+                   help="vlm: socket timeout of one request, at most --deadline-s (default: the deadline)")
+    p.add_argument("--deadline-s", type=float, default=120.0,
+                   help="deadline of each review request, from when it starts (seconds)")
+    p.add_argument("--reviewer-option", type=_option, action="append", metavar="KEY=VALUE",
+                   help="extra reviewer argument (JSON value), repeatable, e.g. token_field=\"max_tokens\" "
+                        "temperature=0 for vlm")
     p.add_argument("--conditions", nargs="+", default=list(INPUT_CONDITIONS), choices=INPUT_CONDITIONS)
     p.add_argument("--json", default=None, help="write the full result to this JSON file")
     p.set_defaults(func=cmd_diagnose_review)
@@ -317,18 +317,22 @@ def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
 
 
 def _make_reviewer(args) -> Reviewer:
-    if args.reviewer == "replay":
-        from pact_rl.modules.reviewers import ReplayReviewer
+    from pact_rl.cli import check_timeouts
 
-        return ReplayReviewer()
-    from pact_rl.modules.reviewers import VLMReviewer
-
-    if not args.base_url or not args.model:
-        raise SystemExit("diagnose-review --reviewer vlm needs --base-url and --model")
-    key_env = None if str(args.api_key_env).lower() == "none" else args.api_key_env
+    options = dict(args.reviewer_option or [])
+    timeout_s = check_timeouts("diagnose-review", args.deadline_s, options.pop("timeout_s", args.timeout_s))
     try:
-        return VLMReviewer(args.base_url, args.model, api_key_env=key_env, timeout_s=args.timeout_s)
-    except ValueError as e:
+        if args.reviewer == "replay":
+            from pact_rl.modules.reviewers import ReplayReviewer
+
+            return ReplayReviewer(**options)
+        from pact_rl.modules.reviewers import VLMReviewer
+
+        if not args.base_url or not args.model:
+            raise SystemExit("diagnose-review --reviewer vlm needs --base-url and --model")
+        key_env = None if str(args.api_key_env).lower() == "none" else args.api_key_env
+        return VLMReviewer(args.base_url, args.model, api_key_env=key_env, **{"timeout_s": timeout_s, **options})
+    except (ValueError, TypeError) as e:
         raise SystemExit(f"diagnose-review: bad reviewer configuration: {e}") from None
 
 
@@ -341,7 +345,11 @@ def cmd_diagnose_review(args) -> int:
         result = diagnose_review(proposals, reviewer, tuple(args.conditions), deadline_s=args.deadline_s)
     finally:
         reviewer.close()
-    result["reviewer"] = repr(reviewer)
+    result["reviewer"] = reviewer.describe()
+    result["privileged"] = bool(reviewer.privileged)
+    from pact_rl.cli import reviewer_label
+
+    print(f"reviewer: {reviewer_label(result['reviewer'])}")
     print(f"proposals: {result['proposals']}   common valid: {result['common_valid']}   "
           f"failed prefixes: {result['failed_prefixes']}   qualified prefixes: {result['qualified_prefixes']}")
     header = f"{'reviewer input':<16} {'FA (%)':>7} {'FR (%)':>7} {'mean k':>7} {'exceptions':>10}"

@@ -22,9 +22,16 @@ an episode whose last proposal faulted ends with ``termination = "exception"`` a
 running (``exception`` = ``"<where>: <type>: <message>"``), counts in ``technical_faults`` and
 ``loop_faults``, and the run goes on (the batched env is rebuilt after an env failure).
 
+*Labels.* ``reviewer`` names the reviewer that was used — ``{"name"`` (the registered name, or
+``None`` for an object passed in)``, "class", "config"`` (its configuration, without secrets)
+``, "privileged"}``, ``None`` for the fixed protocols — and the top-level ``privileged`` is True
+when the reviewer read simulator state no deployed reviewer has (the simulator-replay reviewer,
+or any reviewer given the simulator facts): such a result is an upper bound, not a deployable one.
+
 ``eval_info.json``::
 
-    {"config": {...}, "seeds": [...], "wall_s": ...,
+    {"config": {...}, "reviewer": {"name", "class", "config", "privileged"} | None,
+     "privileged": bool, "seeds": [...], "wall_s": ...,
      "aggregate": {"episodes", "successes", "success_rate", "wilson_95": [lo, hi],
                    "terminations": {"success", "timeout", "retry_exhausted", "exception",
                                     "diverged"},
@@ -62,7 +69,7 @@ from pact_rl.envs.base import ACTION_MODES, CAMERAS, INSTRUCTION_SETS, VARIANTS,
 from pact_rl.envs.experts.evaluate import wilson_interval
 
 __all__ = ["EvalConfig", "REVIEWERS", "register_reviewer", "make_reviewer", "evaluate",
-           "episode_seeds", "summarize", "percentiles", "write_json_atomic"]
+           "episode_seeds", "reviewer_record", "summarize", "percentiles", "write_json_atomic"]
 
 TERMINATIONS = ("success", "timeout", "retry_exhausted", "exception", "diverged")
 
@@ -115,7 +122,9 @@ class EvalConfig:
     instructions=..., max_steps=..., seed=..., **proposer_options)``. ``reviewer`` is a
     registered name (``REVIEWERS``), ``"none"``/``None`` (fixed protocols), or a
     :class:`~pact_rl.collectors.review.Reviewer`. ``privileged``: give the reviewer the simulator
-    facts (``None``: exactly for the registered privileged reviewers, i.e. ``"replay"``).
+    facts (``None``: exactly for the registered privileged reviewers, i.e. ``"replay"``, and
+    reviewer objects whose ``privileged`` attribute is True). For ``"vlm"``,
+    ``reviewer_options["timeout_s"]`` defaults to ``deadline_s`` and may not exceed it.
     """
 
     task: str
@@ -175,6 +184,12 @@ class EvalConfig:
                              f"review; got reviewer {self.reviewer!r} (use 'none' or protocol 'pr')")
         if isinstance(self.reviewer, str) and self.reviewer not in REVIEWERS:
             raise ValueError(f"reviewer must be one of {sorted(REVIEWERS) + ['none']}, got {self.reviewer!r}")
+        timeout_s = self.reviewer_options.get("timeout_s") if isinstance(self.reviewer_options, dict) else None
+        if self.reviewer == "vlm" and timeout_s is not None and not (
+                isinstance(timeout_s, (int, float)) and not isinstance(timeout_s, bool)
+                and 0 < timeout_s <= self.deadline_s):
+            raise ValueError(f"reviewer_options.timeout_s: expected a positive number of seconds no larger "
+                             f"than deadline_s ({self.deadline_s:g}), got {timeout_s!r}")
         if isinstance(self.proposer, str) and self.proposer not in PROPOSERS:
             raise ValueError(f"proposer must be one of {sorted(PROPOSERS)}, got {self.proposer!r}")
         if not isinstance(self.proposer, (str, TensorDictModuleBase)) and not callable(self.proposer):
@@ -323,20 +338,34 @@ def _build_proposer(cfg: EvalConfig):
 
 
 def _build_reviewer(cfg: EvalConfig):
+    """``(reviewer, facts)``: the reviewer, and whether it gets the simulator facts."""
     from pact_rl.collectors.review import Reviewer
 
     if cfg.reviewer is None:
         return None, False
     if isinstance(cfg.reviewer, str):
-        reviewer = make_reviewer(cfg.reviewer, **cfg.reviewer_options)
-        privileged = cfg.reviewer in PRIVILEGED_REVIEWERS
+        options = dict(cfg.reviewer_options)
+        if cfg.reviewer == "vlm":  # its socket timeout never exceeds the review deadline
+            options.setdefault("timeout_s", cfg.deadline_s)
+        reviewer = make_reviewer(cfg.reviewer, **options)
+        facts = cfg.reviewer in PRIVILEGED_REVIEWERS
     else:
         reviewer = cfg.reviewer
-        privileged = type(reviewer).__name__ == "ReplayReviewer"
+        facts = bool(getattr(reviewer, "privileged", False))
     if not isinstance(reviewer, Reviewer):
         raise TypeError(f"reviewer: expected a pact_rl.collectors.review.Reviewer, got "
                         f"{type(reviewer).__name__}")
-    return reviewer, privileged if cfg.privileged is None else bool(cfg.privileged)
+    return reviewer, facts if cfg.privileged is None else bool(cfg.privileged)
+
+
+def reviewer_record(cfg: EvalConfig, reviewer, facts: bool) -> dict | None:
+    """``eval_info.json``'s ``reviewer``: name, class, configuration (no secrets) and whether it
+    is privileged (a privileged reviewer class, or any reviewer given the simulator facts)."""
+    if reviewer is None:
+        return None
+    described = reviewer.describe()
+    return {"name": cfg.reviewer if isinstance(cfg.reviewer, str) else None, "class": described["class"],
+            "config": described["config"], "privileged": bool(described["privileged"] or facts)}
 
 
 def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
@@ -368,9 +397,9 @@ def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     proposer = _build_proposer(cfg)
-    reviewer, privileged = _build_reviewer(cfg)
+    reviewer, facts = _build_reviewer(cfg)
     try:
-        return _run(cfg, proposer, reviewer, privileged, out)
+        return _run(cfg, proposer, reviewer, facts, out)
     finally:  # close what was built here; objects passed in belong to the caller
         if reviewer is not None and isinstance(cfg.reviewer, str):
             reviewer.close()
@@ -533,7 +562,10 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, out: Path | None
         planner.close()
 
     episodes = [results[i] for i in range(cfg.episodes)]
-    info = {"config": cfg.to_json(), "seeds": seeds, "wall_s": time.perf_counter() - t_start,
+    record = reviewer_record(cfg, reviewer, privileged)
+    info = {"config": cfg.to_json(), "reviewer": record,
+            "privileged": bool(record is not None and record["privileged"]),
+            "seeds": seeds, "wall_s": time.perf_counter() - t_start,
             "aggregate": summarize(episodes, loop_faults=loop_faults), "episodes": episodes}
     if out is not None:
         write_json_atomic(out / "eval_info.json", info)

@@ -28,7 +28,6 @@ over the decision's proposals.
 from __future__ import annotations
 
 import collections
-import concurrent.futures as cf
 import itertools
 import time
 from dataclasses import asdict, dataclass, field
@@ -375,7 +374,7 @@ class ProposalReviewPlanner(_PlannerBase):
             from ``("forecast", "image", cam)``), in this fixed order.
         inputs: the reviewer-input condition of ``review_proposal`` (``"previews"``, ...).
         max_resamples: joint resamples after an unapproved proposal (paper: 3).
-        deadline_s: one deadline for the four requests of a proposal.
+        deadline_s: the deadline of each of the four requests of a proposal, from when it starts.
         privileged: ``None``, or the static simulator facts for privileged reviewers (``task``,
             ``variant``, ``action_mode``, optionally ``instructions``); the planner adds
             ``episode_seed``, ``sim_state``, ``step`` (from the observation, which then needs
@@ -386,8 +385,10 @@ class ProposalReviewPlanner(_PlannerBase):
     Contract: in the proposer's in_keys, ``"language_instruction"``, ``("observation", "image",
     cam)`` uint8 ``[B, 3, H, W]`` (a history ``[B, N, 3, H, W]``: the last frame); writes
     ``ATTEMPT_KEY`` for the proposer; out :data:`CHUNK_KEYS` ``[B, 16, ...]``. Elements are
-    reviewed one after the other (each review runs its four requests in parallel on a pool
-    owned by the planner).
+    reviewed one after the other; each review starts its four requests at once, each on its own
+    thread (:func:`~pact_rl.collectors.review.review_proposal`), so requests of an earlier
+    proposal that are still running (cancelled after a veto, or past their deadline) never delay
+    a resample's.
     """
 
     protocol = "pr"
@@ -422,18 +423,6 @@ class ProposalReviewPlanner(_PlannerBase):
         self.max_resamples = max_resamples
         self.deadline_s = float(deadline_s)
         self.privileged = None if privileged is None else dict(privileged)
-        self._pool: cf.ThreadPoolExecutor | None = None
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state["_pool"] = None
-        return state
-
-    @property
-    def pool(self) -> cf.ThreadPoolExecutor:
-        if self._pool is None:
-            self._pool = cf.ThreadPoolExecutor(max_workers=len(CHECKPOINTS), thread_name_prefix="pr-review")
-        return self._pool
 
     def _current(self, td: TensorDictBase, b: int) -> dict[str, np.ndarray]:
         out = {}
@@ -492,7 +481,7 @@ class ProposalReviewPlanner(_PlannerBase):
                             self.reviewer, instruction=instructions[b],
                             current=self._current(tensordict, b), previews=previews,
                             inputs=self.inputs, privileged=self._privileged(tensordict, b, chunk),
-                            deadline_s=self.deadline_s, executor=self.pool)
+                            deadline_s=self.deadline_s)
                         att = Attempt(k=review.k, statuses=dict(review.statuses),
                                       blocked=dict(review.blocked), reasons=dict(review.reasons),
                                       exception=review.exception, cancelled=tuple(review.cancelled),
@@ -514,8 +503,3 @@ class ProposalReviewPlanner(_PlannerBase):
         for b in pending:  # 1 + max_resamples unapproved proposals: the episode ends here
             decisions[b].aborted = True
         return self._write(tensordict, chunks, decisions)
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None

@@ -17,6 +17,14 @@ applies the rules:
   reported in :attr:`ProposalReview.exception`. Faults are counted as the controller sees them: a
   request cancelled after a veto at 4 is never a fault, a fault that arrived before the veto is.
 
+*Requests do not queue.* Each request runs on its own (daemon) thread, started when the proposal
+is reviewed, whatever earlier requests are still running; its deadline counts from when that
+thread starts it. A request whose answer is no longer needed (cancelled after a veto at 4, or past
+its deadline) gets its :class:`CancelToken` cancelled: a reviewer that can abort its work does so
+(:class:`~pact_rl.modules.reviewers.VLMReviewer` closes its HTTP connection). A reviewer that
+cannot be interrupted keeps its thread until it returns, but nothing waits for it: the next
+proposal's requests start at once all the same.
+
 Image layout (owned here): every frame is uint8 ``[3, H, W]`` (C×H×W, as the TorchRL env writes
 it); camera order is the dict order and stays fixed across requests.
 """
@@ -25,7 +33,9 @@ from __future__ import annotations
 
 import abc
 import concurrent.futures as cf
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +44,7 @@ from pact_rl.collectors.controller import CHECKPOINTS, STATUSES, effective_block
 
 __all__ = [
     "CHECKPOINTS",
+    "CancelToken",
     "FAULT_KINDS",
     "INPUT_CONDITIONS",
     "ProposalReview",
@@ -99,13 +110,93 @@ class ReviewAnswer:
     reason: str
 
 
+class CancelToken:
+    """The cancellation signal and deadline of one review request (thread-safe).
+
+    :func:`review_proposal` hands one to :meth:`Reviewer.review_cancellable` per request, sets
+    :attr:`deadline` when the request starts and cancels the token when the answer is no longer
+    needed (a valid veto at 4 ended the review, or the deadline passed). A reviewer reads
+    :meth:`remaining` to bound its own waits and registers :meth:`on_cancel` callbacks that abort
+    its work (close a connection).
+    """
+
+    def __init__(self, deadline: float | None = None):
+        self.deadline = deadline  # time.monotonic() seconds, or None (no deadline)
+        self.reason: str | None = None
+        self._event = threading.Event()
+        self._lock = threading.Lock()
+        self._callbacks: list[Callable[[], None]] = []
+
+    @property
+    def cancelled(self) -> bool:
+        return self._event.is_set()
+
+    def remaining(self) -> float | None:
+        """Seconds left to the deadline (negative when past it), or ``None`` without one."""
+        return None if self.deadline is None else self.deadline - time.monotonic()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until cancelled (True) or ``timeout`` seconds passed (False)."""
+        return self._event.wait(timeout)
+
+    def cancel(self, reason: str = "cancelled") -> None:
+        """Cancel (once; later calls do nothing) and run the registered callbacks."""
+        with self._lock:
+            if self._event.is_set():
+                return
+            self.reason = reason
+            self._event.set()
+            callbacks, self._callbacks = self._callbacks, []
+        for fn in callbacks:
+            try:
+                fn()
+            except Exception:  # noqa: BLE001 - an abort that fails must not break the review
+                pass
+
+    def on_cancel(self, fn: Callable[[], None]) -> Callable[[], None]:
+        """Run ``fn()`` on cancellation (at once if already cancelled); returns a function that
+        unregisters it (call it when the work ``fn`` would abort is over)."""
+        with self._lock:
+            if not self._event.is_set():
+                self._callbacks.append(fn)
+                return lambda: self._discard(fn)
+        fn()
+        return lambda: None
+
+    def _discard(self, fn) -> None:
+        with self._lock:
+            if fn in self._callbacks:
+                self._callbacks.remove(fn)
+
+
 class Reviewer(abc.ABC):
     """Answers one :class:`ReviewRequest`. Implementations must be safe to call from several
-    threads at once (the four requests of a proposal run in parallel)."""
+    threads at once (the four requests of a proposal run in parallel).
+
+    Attributes:
+        privileged: True for a reviewer that reads simulator state (``ReviewRequest.privileged``)
+            that no deployed reviewer has — an upper bound, labelled as such in evaluation output.
+    """
+
+    privileged: bool = False
 
     @abc.abstractmethod
     def review(self, request: ReviewRequest) -> ReviewAnswer:
         """Answer ``request``; raise :class:`ReviewFault` on a technical fault."""
+
+    def review_cancellable(self, request: ReviewRequest, token: CancelToken) -> ReviewAnswer:
+        """What :func:`review_proposal` calls: :meth:`review`, within ``token``'s deadline and
+        aborted when ``token`` is cancelled. The default ignores the token (the request then runs
+        to its end on its own thread); reviewers that wait on I/O should override it."""
+        return self.review(request)
+
+    def config(self) -> dict:
+        """JSON-ready configuration, without secrets (evaluation output records it)."""
+        return {}
+
+    def describe(self) -> dict:
+        """``{"class", "config", "privileged"}``: what evaluation output says about the reviewer."""
+        return {"class": type(self).__name__, "config": self.config(), "privileged": bool(self.privileged)}
 
     def close(self) -> None:
         """Release resources (connections, simulators). The default does nothing."""
@@ -125,7 +216,7 @@ class ProposalReview:
         exception: ``None``, or ``"<kind>: <message>"`` of the first technical fault the controller
             saw (execution withheld). This is the single field to count exceptions from.
         cancelled: checkpoints cancelled after a valid veto at 4 (never faults).
-        latency_s: wall time from sending the requests to the decision.
+        latency_s: wall time from starting the requests to the decision.
     """
 
     k: int
@@ -196,10 +287,10 @@ def _validate_answer(answer) -> ReviewAnswer:
     return answer
 
 
-def _call(reviewer: Reviewer, request: ReviewRequest) -> ReviewAnswer:
+def _call(reviewer: Reviewer, request: ReviewRequest, token: CancelToken) -> ReviewAnswer:
     """Run one review; every failure becomes a ReviewFault (OSError → transport, else invalid)."""
     try:
-        answer = reviewer.review(request)
+        answer = reviewer.review_cancellable(request, token)
     except ReviewFault:
         raise
     except OSError as e:  # network-level failures a reviewer did not wrap
@@ -209,11 +300,39 @@ def _call(reviewer: Reviewer, request: ReviewRequest) -> ReviewAnswer:
     return _validate_answer(answer)
 
 
+class _Request:
+    """One request running on its own daemon thread; ``future`` carries its answer or fault."""
+
+    def __init__(self, reviewer: Reviewer, request: ReviewRequest, deadline_s: float, submitted: float):
+        self.deadline_s = deadline_s
+        self.submitted = submitted
+        self.started: float | None = None  # set by the thread when the request starts
+        self.token = CancelToken()
+        self.future: cf.Future = cf.Future()
+        self.future.set_running_or_notify_cancel()
+        self._thread = threading.Thread(target=self._run, args=(reviewer, request), daemon=True,
+                                        name=f"pr-review-h{request.horizon}")
+        self._thread.start()
+
+    def _run(self, reviewer: Reviewer, request: ReviewRequest) -> None:
+        self.started = time.monotonic()
+        self.token.deadline = self.started + self.deadline_s
+        try:
+            self.future.set_result(_call(reviewer, request, self.token))
+        except BaseException as e:  # noqa: BLE001 - handed to the waiting thread
+            self.future.set_exception(e)
+
+    @property
+    def expires(self) -> float:
+        """When this request's deadline passes: ``deadline_s`` after it started (after it was
+        submitted while its thread has not started yet)."""
+        return (self.submitted if self.started is None else self.started) + self.deadline_s
+
+
 def review_proposal(reviewer: Reviewer, *, instruction: str, current: dict[str, np.ndarray],
                     previews: dict[str, np.ndarray], inputs: str = "previews",
-                    privileged: dict | None = None, deadline_s: float = 30.0,
-                    executor: cf.Executor | None = None) -> ProposalReview:
-    """Review one proposal with four parallel requests and one deadline; returns k and the record.
+                    privileged: dict | None = None, deadline_s: float = 30.0) -> ProposalReview:
+    """Review one proposal with four parallel requests under one deadline; returns k and the record.
 
     Args:
         reviewer: any :class:`Reviewer` (thread-safe).
@@ -225,13 +344,14 @@ def review_proposal(reviewer: Reviewer, *, instruction: str, current: dict[str, 
             previews: ``[0, 3, H, W]``) or ``"copied_current"`` (the current frame in place of
             every preview) — the reviewer-input conditions of the paper's diagnostics.
         privileged: simulator facts for privileged reviewers (see :class:`ReviewRequest`).
-        deadline_s: one deadline for all four requests, from when they are sent.
-        executor: a thread pool to run the requests on (reused across proposals; needs ≥ 4
-            workers for full parallelism). ``None`` creates one for this call.
+        deadline_s: the deadline of each of the four requests, counted from when it starts. The
+            four start at once, each on its own thread, whatever earlier requests still run.
 
     Returns:
         :class:`ProposalReview`. Faults never raise: a non-:class:`ReviewFault` exception of the
         reviewer counts as ``"transport"`` when it is an ``OSError`` and ``"invalid"`` otherwise.
+        A request past its deadline is one ``"timeout"`` fault, and its token is cancelled; so
+        are the requests still running after a valid veto at 4 (those are not faults).
 
     Raises:
         ValueError / TypeError: malformed inputs (before any request is sent).
@@ -242,11 +362,10 @@ def review_proposal(reviewer: Reviewer, *, instruction: str, current: dict[str, 
         raise TypeError(f"reviewer: expected a pact_rl.collectors.review.Reviewer, got {type(reviewer).__name__}")
     requests = build_requests(instruction=instruction, current=current, previews=previews, inputs=inputs,
                               privileged=privileged)
-    own = executor is None
-    pool = cf.ThreadPoolExecutor(max_workers=len(CHECKPOINTS), thread_name_prefix="review") if own else executor
+    deadline_s = float(deadline_s)
     t0 = time.monotonic()
-    deadline = t0 + float(deadline_s)
-    futures = {pool.submit(_call, reviewer, requests[h]): h for h in CHECKPOINTS}
+    calls = {h: _Request(reviewer, requests[h], deadline_s, t0) for h in CHECKPOINTS}
+    futures = {calls[h].future: h for h in CHECKPOINTS}
     statuses: dict[int, str | None] = {h: None for h in CHECKPOINTS}
     blocked: dict[int, int | None] = {h: None for h in CHECKPOINTS}
     reasons: dict[int, str] = {}
@@ -274,36 +393,30 @@ def review_proposal(reviewer: Reviewer, *, instruction: str, current: dict[str, 
                 veto = veto or blocked[h] == CHECKPOINTS[0]
         return veto
 
-    try:
-        while pending and not vetoed:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
-            done, pending = cf.wait(pending, timeout=remaining, return_when=cf.FIRST_COMPLETED)
-            vetoed = harvest(done) or vetoed
-        if pending and not vetoed:  # answers that landed right at the deadline still count
-            done, pending = cf.wait(pending, timeout=0)
-            vetoed = harvest(done) or vetoed
-        cancelled: list[int] = []
-        for fut in pending:
+    while pending and not vetoed:
+        now = time.monotonic()
+        for fut in sorted(pending, key=lambda f: futures[f]):  # answers right at the deadline still count
             h = futures[fut]
-            if vetoed:  # the outcome is k = 0 whatever these say: not a fault
-                fut.cancel()
-                cancelled.append(h)
-                reasons[h] = "cancelled"
-            else:  # the deadline passed first
-                fut.cancel()
+            if not fut.done() and calls[h].expires <= now:
+                pending.discard(fut)
+                calls[h].token.cancel("deadline")
                 msg = f"timeout: no answer for h={h} within the {deadline_s:g} s deadline"
                 faults[h] = "timeout"
                 reasons[h] = msg
                 first_fault = first_fault or msg
-    finally:
-        if own:
-            pool.shutdown(wait=False, cancel_futures=True)
+        if not pending:
+            break
+        wait = max(0.0, min(calls[futures[f]].expires for f in pending) - now)
+        done, pending = cf.wait(pending, timeout=wait, return_when=cf.FIRST_COMPLETED)
+        vetoed = harvest(done) or vetoed
+    cancelled = sorted(futures[f] for f in pending)  # only left after a valid veto at 4
+    for h in cancelled:  # the outcome is k = 0 whatever these say: not a fault
+        calls[h].token.cancel("veto at checkpoint 4")
+        reasons[h] = "cancelled"
     latency = time.monotonic() - t0
     if vetoed or first_fault is not None:
         k = 0
     else:
         k = select_prefix(statuses, blocked)
     return ProposalReview(k=k, statuses=statuses, blocked=blocked, reasons=reasons, exception=first_fault,
-                          cancelled=tuple(sorted(cancelled)), latency_s=latency, faults=faults)
+                          cancelled=tuple(cancelled), latency_s=latency, faults=faults)

@@ -1,8 +1,9 @@
 """Proposal Review reviewers behind one interface (:class:`pact_rl.collectors.review.Reviewer`).
 
 * :class:`VLMReviewer` — a vision–language model behind any OpenAI-compatible chat-completions
-  server (a hosted API, vLLM, SGLang). Images go as base64 data URLs; the answer is a strict JSON
-  object; HTTP/network problems and unparsable answers raise :class:`ReviewFault`.
+  server (a hosted API, vLLM, SGLang), reasoning models included. Images go as base64 data URLs;
+  the answer is a strict JSON object; HTTP/network problems and unparsable answers raise
+  :class:`ReviewFault`; a request whose answer is no longer needed closes its connection.
 * :class:`ReplayReviewer` — privileged: restores the simulator at the decision, executes the
   prefix and judges it with the task's own signals (stage, contacts, divergence). An upper bound
   for PR, and the labeller of prefixes for the FA/FR diagnostics (``label_prefixes``).
@@ -13,6 +14,7 @@ Images arrive C×H×W uint8 (the TorchRL env layout) and are encoded H×W×C by 
 from __future__ import annotations
 
 import base64
+import functools
 import hashlib
 import http.client
 import io
@@ -30,7 +32,7 @@ from collections import OrderedDict
 import mujoco
 import numpy as np
 
-from pact_rl.collectors.review import (CHECKPOINTS, ReviewAnswer, ReviewFault, Reviewer,
+from pact_rl.collectors.review import (CHECKPOINTS, CancelToken, ReviewAnswer, ReviewFault, Reviewer,
                                        ReviewRequest)
 
 __all__ = ["ANSWER_SCHEMA", "ReplayReviewer", "SYSTEM_PROMPT", "VLMReviewer", "parse_answer"]
@@ -119,8 +121,100 @@ def _encode_image(frame: np.ndarray, fmt: str) -> str:
     return f"data:image/{fmt};base64,{base64.b64encode(buf.getvalue()).decode('ascii')}"
 
 
+class _Connections:
+    """The sockets one HTTP request opened, so that another thread can abort it: shutting a socket
+    down wakes the blocked ``recv`` at once (``close`` alone may not)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._sockets: list[socket.socket] = []
+        self.aborted = False
+
+    def create_connection(self, *args, **kwargs) -> socket.socket:
+        sock = socket.create_connection(*args, **kwargs)
+        with self._lock:
+            self._sockets.append(sock)
+            aborted = self.aborted
+        if aborted:  # cancelled while connecting: do not send the request
+            _shutdown(sock)
+        return sock
+
+    def abort(self) -> None:
+        with self._lock:
+            self.aborted = True
+            sockets = list(self._sockets)
+        for sock in sockets:
+            _shutdown(sock)
+
+
+def _shutdown(sock: socket.socket) -> None:
+    try:
+        sock.shutdown(socket.SHUT_RDWR)
+    except OSError:  # already closed or never connected
+        pass
+
+
+class _TrackedHTTPConnection(http.client.HTTPConnection):
+    def __init__(self, *args, connections: _Connections, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._create_connection = connections.create_connection
+
+
+class _TrackedHTTPSConnection(http.client.HTTPSConnection):
+    def __init__(self, *args, connections: _Connections, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._create_connection = connections.create_connection  # the TCP socket under TLS
+
+
+class _TrackingHandler:
+    """Mixin for urllib's HTTP(S) handlers: their connections register with ``_Connections``."""
+
+    _TRACKED = {http.client.HTTPConnection: _TrackedHTTPConnection,
+                http.client.HTTPSConnection: _TrackedHTTPSConnection}
+
+    def __init__(self, connections: _Connections):
+        super().__init__()
+        self._connections = connections
+
+    def do_open(self, http_class, req, **kwargs):
+        tracked = functools.partial(self._TRACKED.get(http_class, http_class), connections=self._connections)
+        return super().do_open(tracked, req, **kwargs)
+
+
+class _HTTPHandler(_TrackingHandler, urllib.request.HTTPHandler):
+    pass
+
+
+class _HTTPSHandler(_TrackingHandler, urllib.request.HTTPSHandler):
+    pass
+
+
+def _error_detail(raw: bytes) -> str:
+    """The readable part of an HTTP error body: an OpenAI-style ``{"error": {"message", "param",
+    "code"}}`` object as ``message (param ..., code ...)``, anything else as its first 1,000
+    characters."""
+    text = raw.decode("utf-8", "replace").strip()
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError:
+        return text[:1000]
+    err = obj.get("error", obj) if isinstance(obj, dict) else obj
+    if isinstance(err, dict) and isinstance(err.get("message"), str):
+        extra = ", ".join(f"{k} {err[k]!r}" for k in ("param", "code", "type") if err.get(k))
+        return err["message"][:1000] + (f" ({extra})" if extra else "")
+    return (err if isinstance(err, str) else json.dumps(err))[:1000]
+
+
 class VLMReviewer(Reviewer):
     """A reviewer behind an OpenAI-compatible ``/chat/completions`` endpoint.
+
+    The default request is what current OpenAI-compatible servers accept from every model,
+    reasoning models included (OpenAI's GPT-5 / o-series reject ``max_tokens`` and any
+    non-default ``temperature`` with HTTP 400, and count their reasoning tokens against the
+    completion budget): the budget goes as ``max_completion_tokens`` (also accepted by vLLM and
+    SGLang) and no ``temperature`` is sent. Older servers that only know ``max_tokens`` take
+    ``token_field="max_tokens"``; deterministic decoding on a non-reasoning model takes
+    ``temperature=0``.
 
     Args:
         base_url: the API root, e.g. ``"https://api.openai.com/v1"`` or ``"http://127.0.0.1:8000/v1"``;
@@ -129,10 +223,20 @@ class VLMReviewer(Reviewer):
         api_key_env: the environment variable holding the API key (read once, here), or ``None``
             for local servers that need none. The key is sent only in the ``Authorization``
             header; it never appears in ``repr``, error messages or anything this class writes.
-        timeout_s: socket timeout of one request (connect and each read).
-        temperature, max_tokens: sampling settings sent with every request.
+        timeout_s: socket timeout of one request (connect and each read). Inside
+            :func:`~pact_rl.collectors.review.review_proposal` it is capped by the time left to
+            the request's deadline, so it never exceeds the review deadline; when the answer is no
+            longer needed (veto at 4, deadline passed) the connection is closed at once.
+        temperature: sampling temperature sent with every request, or ``None`` (default) to send
+            none and use the server's default — the only setting reasoning models accept.
+        max_tokens: the completion budget (visible answer plus any reasoning tokens). The default,
+            16,384, leaves a reasoning model room to think before its short JSON answer; a server
+            whose context is smaller rejects it with HTTP 400 (the fault reason says so): lower it.
+        token_field: the request field the budget goes in: ``"max_completion_tokens"`` (default:
+            OpenAI, vLLM, SGLang) or ``"max_tokens"`` (older servers).
         image_format: ``"png"`` (lossless, default) or ``"jpeg"``.
-        extra_headers: further HTTP headers (e.g. an organization id).
+        extra_headers: further HTTP headers (e.g. an organization id); their values are never
+            written out (only their names).
         response_format: ``"json_schema"`` (strict schema, OpenAI/vLLM/SGLang), ``"json_object"``
             or ``None`` (servers without structured output); answers are parsed defensively in
             every case.
@@ -144,13 +248,15 @@ class VLMReviewer(Reviewer):
     Examples:
         >>> rv = VLMReviewer("http://127.0.0.1:8000/v1", "qwen3-vl", api_key_env=None, timeout_s=30)
         >>> rv
-        VLMReviewer(url='http://127.0.0.1:8000/v1/chat/completions', model='qwen3-vl', api_key=none, timeout_s=30, temperature=0, max_tokens=256, image_format='png', response_format='json_schema', extra_headers=[])
+        VLMReviewer(url='http://127.0.0.1:8000/v1/chat/completions', model='qwen3-vl', api_key=none, timeout_s=30, temperature=None, max_tokens=16384, token_field='max_completion_tokens', image_format='png', response_format='json_schema', extra_headers=[])
     """
 
+    TOKEN_FIELDS = ("max_completion_tokens", "max_tokens")
+
     def __init__(self, base_url: str, model: str, *, api_key_env: str | None = "OPENAI_API_KEY",
-                 timeout_s: float = 60.0, temperature: float = 0.0, max_tokens: int = 256,
-                 image_format: str = "png", extra_headers: dict[str, str] | None = None,
-                 response_format: str | None = "json_schema"):
+                 timeout_s: float = 60.0, temperature: float | None = None, max_tokens: int = 16384,
+                 token_field: str = "max_completion_tokens", image_format: str = "png",
+                 extra_headers: dict[str, str] | None = None, response_format: str | None = "json_schema"):
         if not isinstance(base_url, str) or not base_url.strip():
             raise ValueError(f"base_url: expected an http(s) URL such as 'http://127.0.0.1:8000/v1', got {base_url!r}")
         parts = urllib.parse.urlsplit(base_url.strip())
@@ -178,10 +284,14 @@ class VLMReviewer(Reviewer):
             key = key.strip()
         if isinstance(timeout_s, bool) or not isinstance(timeout_s, (int, float)) or not timeout_s > 0:
             raise ValueError(f"timeout_s: expected a positive number of seconds, got {timeout_s!r}")
-        if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or not 0 <= temperature <= 2:
-            raise ValueError(f"temperature: expected a number in [0, 2], got {temperature!r}")
+        if temperature is not None and (isinstance(temperature, bool) or not isinstance(temperature, (int, float))
+                                        or not 0 <= temperature <= 2):
+            raise ValueError(f"temperature: expected None (the server's default) or a number in [0, 2], "
+                             f"got {temperature!r}")
         if isinstance(max_tokens, bool) or not isinstance(max_tokens, int) or max_tokens < 16:
             raise ValueError(f"max_tokens: expected an int >= 16 (room for the JSON answer), got {max_tokens!r}")
+        if token_field not in self.TOKEN_FIELDS:
+            raise ValueError(f"token_field: expected one of {list(self.TOKEN_FIELDS)}, got {token_field!r}")
         if image_format not in ("png", "jpeg"):
             raise ValueError(f"image_format: expected 'png' or 'jpeg', got {image_format!r}")
         if response_format not in _RESPONSE_FORMATS:
@@ -194,27 +304,37 @@ class VLMReviewer(Reviewer):
         self.model = model
         self.api_key_env = api_key_env
         self.timeout_s = float(timeout_s)
-        self.temperature = float(temperature)
+        self.temperature = None if temperature is None else float(temperature)
         self.max_tokens = max_tokens
+        self.token_field = token_field
         self.image_format = image_format
         self.response_format = response_format
         self._extra_headers = headers
         self.__key = key  # name-mangled; only _headers() reads it
         # No proxies for loopback servers (a local vLLM must not go through $http_proxy).
-        handlers = [urllib.request.ProxyHandler({})] if parts.hostname in ("127.0.0.1", "localhost", "::1") else []
-        self._opener = urllib.request.build_opener(*handlers)
+        self._no_proxy = parts.hostname in ("127.0.0.1", "localhost", "::1")
 
     def __repr__(self) -> str:
         key = "none" if self.__key is None else f"from ${self.api_key_env}"
+        temperature = "None" if self.temperature is None else f"{self.temperature:g}"
         return (f"VLMReviewer(url={self.url!r}, model={self.model!r}, api_key={key}, "
-                f"timeout_s={self.timeout_s:g}, temperature={self.temperature:g}, "
-                f"max_tokens={self.max_tokens}, image_format={self.image_format!r}, "
-                f"response_format={self.response_format!r}, extra_headers={sorted(self._extra_headers)})")
+                f"timeout_s={self.timeout_s:g}, temperature={temperature}, "
+                f"max_tokens={self.max_tokens}, token_field={self.token_field!r}, "
+                f"image_format={self.image_format!r}, response_format={self.response_format!r}, "
+                f"extra_headers={sorted(self._extra_headers)})")
 
     __str__ = __repr__
 
     def __reduce__(self):  # never pickle the key
         raise TypeError("VLMReviewer is not picklable (it holds an API key); build it in the worker")
+
+    def config(self) -> dict:
+        """The configuration without secrets: the key's variable name, never the key; header
+        names, never their values."""
+        return {"url": self.url, "model": self.model, "api_key_env": self.api_key_env,
+                "timeout_s": self.timeout_s, "temperature": self.temperature, "max_tokens": self.max_tokens,
+                "token_field": self.token_field, "image_format": self.image_format,
+                "response_format": self.response_format, "extra_headers": sorted(self._extra_headers)}
 
     def _headers(self) -> dict[str, str]:
         h = {"Content-Type": "application/json", "Accept": "application/json", **self._extra_headers}
@@ -252,8 +372,11 @@ class VLMReviewer(Reviewer):
         return [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": parts}]
 
     def payload(self, request: ReviewRequest) -> dict:
-        body = {"model": self.model, "messages": self.messages(request), "temperature": self.temperature,
-                "max_tokens": self.max_tokens}
+        """The JSON request body: model, messages, the budget under ``token_field``, ``temperature``
+        unless None, and the response format."""
+        body = {"model": self.model, "messages": self.messages(request), self.token_field: self.max_tokens}
+        if self.temperature is not None:
+            body["temperature"] = self.temperature
         if self.response_format == "json_schema":
             body["response_format"] = {"type": "json_schema", "json_schema": {
                 "name": "proposal_review", "strict": True, "schema": ANSWER_SCHEMA}}
@@ -262,32 +385,64 @@ class VLMReviewer(Reviewer):
         return body
 
     def review(self, request: ReviewRequest) -> ReviewAnswer:
+        return self.review_cancellable(request, CancelToken())
+
+    def review_cancellable(self, request: ReviewRequest, token: CancelToken) -> ReviewAnswer:
+        """One request; its socket timeout is ``min(timeout_s, time left to token's deadline)``,
+        and cancelling ``token`` closes the connection (the server sees the client go away)."""
+        timeout = self.timeout_s
+        remaining = token.remaining()
+        if remaining is not None:
+            if remaining <= 0:
+                raise ReviewFault("timeout", f"the review deadline passed before the request to {self.url} was sent")
+            timeout = min(timeout, remaining)
+        if token.cancelled:
+            raise ReviewFault("transport", f"aborted before sending: {token.reason}")
         data = json.dumps(self.payload(request)).encode("utf-8")
         req = urllib.request.Request(self.url, data=data, headers=self._headers(), method="POST")
+        connections = _Connections()
+        handlers = [_HTTPHandler(connections), _HTTPSHandler(connections)]
+        if self._no_proxy:
+            handlers.insert(0, urllib.request.ProxyHandler({}))
+        opener = urllib.request.build_opener(*handlers)
+        unregister = token.on_cancel(connections.abort)
         try:
-            with self._opener.open(req, timeout=self.timeout_s) as resp:
-                raw = resp.read()
+            return self._answer(self._post(opener, req, timeout))
+        except ReviewFault:
+            if connections.aborted:  # our own abort broke the exchange: say so, not what it looked like
+                raise ReviewFault("transport", f"aborted: {token.reason}") from None
+            raise
+        finally:
+            unregister()
+
+    def _post(self, opener, req, timeout: float) -> bytes:
+        try:
+            with opener.open(req, timeout=timeout) as resp:
+                return resp.read()
         except urllib.error.HTTPError as e:
             try:
-                detail = e.read(300).decode("utf-8", "replace")
+                detail = _error_detail(e.read(4096))
             except Exception:  # the body itself may be broken
                 detail = ""
             e.close()
-            raise ReviewFault("transport", self._redact(f"HTTP {e.code} from {self.url}: {detail!r}")) from None
+            raise ReviewFault("transport", self._redact(f"HTTP {e.code} from {self.url}: {detail}")) from None
         except urllib.error.URLError as e:
             if isinstance(e.reason, (socket.timeout, TimeoutError)):
-                raise ReviewFault("timeout", f"no connection to {self.url} within {self.timeout_s:g} s") from None
+                raise ReviewFault("timeout", f"no connection to {self.url} within {timeout:g} s") from None
             raise ReviewFault("transport", self._redact(f"cannot reach {self.url}: {e.reason}")) from None
         except (socket.timeout, TimeoutError):
-            raise ReviewFault("timeout", f"no answer from {self.url} within {self.timeout_s:g} s") from None
+            raise ReviewFault("timeout", f"no answer from {self.url} within {timeout:g} s") from None
         except (OSError, http.client.HTTPException) as e:  # reset, refused, broken status line, ...
             raise ReviewFault("transport", self._redact(f"{type(e).__name__} from {self.url}: {e}")) from None
+
+    def _answer(self, raw: bytes) -> ReviewAnswer:
         try:
             body = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise ReviewFault("invalid", f"response body is not JSON: {raw[:120]!r}") from None
         try:
-            message = body["choices"][0]["message"]
+            choice = body["choices"][0]
+            message = choice["message"]
         except (KeyError, IndexError, TypeError):
             raise ReviewFault("invalid", f"response is not a chat completion (no choices[0].message): "
                                          f"{self._redact(str(body))[:160]}") from None
@@ -295,7 +450,17 @@ class VLMReviewer(Reviewer):
             raise ReviewFault("invalid", f"choices[0].message must be an object, got {type(message).__name__}")
         if message.get("refusal"):
             raise ReviewFault("invalid", f"the model refused: {str(message['refusal'])[:160]!r}")
-        return parse_answer(message.get("content"))
+        content = message.get("content")
+        if isinstance(choice, dict) and choice.get("finish_reason") == "length" and not content:
+            usage = body.get("usage") if isinstance(body.get("usage"), dict) else {}
+            details = usage.get("completion_tokens_details")
+            reasoning = details.get("reasoning_tokens") if isinstance(details, dict) else None
+            spent = "" if reasoning is None else f", {reasoning} of them reasoning tokens"
+            raise ReviewFault("invalid", f"the answer was cut off by the completion budget "
+                                         f"({self.token_field}={self.max_tokens}; "
+                                         f"{usage.get('completion_tokens', '?')} completion tokens{spent}); "
+                                         f"raise max_tokens")
+        return parse_answer(content)
 
 
 # -------------------------------------------------------------------------------------- replay
@@ -384,6 +549,7 @@ class ReplayReviewer(Reviewer):
     """
 
     GRIP_MARGIN = 0.1
+    privileged = True  # it replays the proposal in a simulator: state no deployed reviewer has
 
     def __init__(self, *, progress_required: bool = True, collision_threshold: float = 0.002,
                  drop_check: bool = True, drop_speed: float = 0.05, progress_margin: float = 0.005,
@@ -401,6 +567,11 @@ class ReplayReviewer(Reviewer):
         self._lock = threading.Lock()
         self._cache: OrderedDict[str, _Trace] = OrderedDict()
         self._cache_size = int(cache_size)
+
+    def config(self) -> dict:
+        return {"progress_required": self.progress_required, "collision_threshold": self.collision_threshold,
+                "drop_check": self.drop_check, "drop_speed": self.drop_speed,
+                "progress_margin": self.progress_margin}
 
     def __repr__(self) -> str:
         return (f"ReplayReviewer(progress_required={self.progress_required}, "

@@ -141,6 +141,20 @@ def _option(raw: str) -> tuple[str, object]:
         return key, value
 
 
+def check_timeouts(command: str, deadline_s: float, timeout_s: float | None) -> float:
+    """The VLM socket timeout of ``--timeout-s`` (default: the deadline), checked against
+    ``--deadline-s``: a request's socket timeout never exceeds its review deadline."""
+    if not deadline_s > 0:
+        raise SystemExit(f"pact-rl {command}: error: --deadline-s: expected a positive number of seconds, "
+                         f"got {deadline_s:g}")
+    if timeout_s is None:
+        return deadline_s
+    if isinstance(timeout_s, bool) or not isinstance(timeout_s, (int, float)) or not 0 < timeout_s <= deadline_s:
+        raise SystemExit(f"pact-rl {command}: error: --timeout-s: expected a positive number of seconds "
+                         f"no larger than --deadline-s ({deadline_s:g}), got {timeout_s!r}")
+    return timeout_s
+
+
 def cmd_evaluate(args) -> int:
     from pact_rl.collectors.evaluate import EvalConfig, evaluate
 
@@ -148,10 +162,13 @@ def cmd_evaluate(args) -> int:
     if args.proposer == "scripted":
         proposer_options = {"noise": args.noise, "bad_prob": args.bad_prob,
                             "bad_scale": args.bad_scale, **proposer_options}
+    extra = dict(args.reviewer_option or [])
+    timeout_s = check_timeouts("evaluate", args.deadline_s, extra.pop("timeout_s", args.timeout_s))
     reviewer_options = {}
     if args.reviewer == "vlm":
         reviewer_options = {"base_url": args.base_url, "model": args.model,
-                            "api_key_env": args.api_key_env or None}
+                            "api_key_env": args.api_key_env or None, "timeout_s": timeout_s}
+    reviewer_options.update(extra)
     try:
         cfg = EvalConfig(task=args.task, protocol=args.protocol, proposer=args.proposer,
                          proposer_options=proposer_options, reviewer=args.reviewer,
@@ -168,6 +185,7 @@ def cmd_evaluate(args) -> int:
     lo, hi = a["wilson_95"]
     print(f"task={args.task} protocol={args.protocol} episodes={a['episodes']} seeds={info['seeds'][0]}.."
           f"{info['seeds'][-1]}")
+    print(f"reviewer: {reviewer_label(info['reviewer'])}")
     print(f"success {a['successes']}/{a['episodes']} = {a['success_rate']:.1%}  95% Wilson [{lo:.1%}, {hi:.1%}]")
     mah = a["mean_approved_horizon"]
     ppd = a["proposals_per_decision"]
@@ -176,6 +194,17 @@ def cmd_evaluate(args) -> int:
     print(f"terminations: {a['terminations']}  technical faults: {a['technical_faults']}")
     print(f"wrote {Path(args.out) / 'eval_info.json'}")
     return 0
+
+
+def reviewer_label(reviewer: dict | None) -> str:
+    """One line naming a reviewer record (``eval_info.json`` → ``reviewer``) and whether it is
+    privileged."""
+    if reviewer is None:
+        return "none (fixed prefix, no review)"
+    config = ", ".join(f"{k}={v!r}" for k, v in reviewer["config"].items())
+    flag = ("  [PRIVILEGED: reads simulator state no deployed reviewer has]" if reviewer["privileged"]
+            else "  [not privileged]")
+    return f"{reviewer['class']}({config}){flag}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -226,9 +255,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="vlm: model name")
     p.add_argument("--api-key-env", default="OPENAI_API_KEY",
                    help="vlm: environment variable with the API key ('' for none)")
+    p.add_argument("--timeout-s", type=float, default=None,
+                   help="vlm: socket timeout of one request, at most --deadline-s (default: the deadline)")
+    p.add_argument("--reviewer-option", type=_option, action="append", metavar="KEY=VALUE",
+                   help="extra reviewer argument (JSON value), repeatable, e.g. token_field=\"max_tokens\" "
+                        "temperature=0 max_tokens=4096 for vlm")
     p.add_argument("--inputs", default="previews", choices=("previews", "current_only", "copied_current"))
     p.add_argument("--max-resamples", type=int, default=3)
-    p.add_argument("--deadline-s", type=float, default=30.0)
+    p.add_argument("--deadline-s", type=float, default=30.0,
+                   help="deadline of each review request, from when it starts (seconds)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--cameras", nargs="+", default=["top"], choices=CAMERAS)

@@ -4,7 +4,9 @@ A thin recipe over :func:`pact_rl.collectors.evaluate.evaluate`: for each protoc
 ``protocols`` it runs the same ``eval.episodes`` episodes (env seeds ``eval.seed + i``: matched
 comparisons) with the same proposer, writes ``<out>/<protocol>/eval_info.json`` (and rerun
 recordings with ``eval.record``), then ``<out>/summary.json`` and a table: success rate with its
-95% Wilson interval, mean approved horizon, proposals per decision, terminations, latency.
+95% Wilson interval, mean approved horizon, proposals per decision, terminations, latency, and
+the reviewer of each row — its class and configuration, and whether it is privileged (the
+simulator-replay reviewer reads simulator state no deployed reviewer has: an upper bound).
 
 The default config is embedded below (``DEFAULT``) and mirrored in ``recipes/evaluate.json``;
 ``--config FILE`` replaces it, ``--set section.key=VALUE`` (JSON values) overrides single fields.
@@ -100,23 +102,38 @@ def make_eval_configs(cfg: dict) -> dict:
 
 def summary_row(protocol: str, info: dict) -> dict:
     a = info["aggregate"]
-    return {"protocol": protocol, "success_rate": a["success_rate"], "wilson_95": a["wilson_95"],
+    return {"protocol": protocol, "reviewer": info["reviewer"], "privileged": info["privileged"],
+            "success_rate": a["success_rate"], "wilson_95": a["wilson_95"],
             "mean_approved_horizon": a["mean_approved_horizon"],
             "proposals_per_decision": a["proposals_per_decision"],
             "terminations": a["terminations"], "technical_faults": a["technical_faults"],
             "decision_latency_p50_s": a["latency_s"]["decision"]["p50"]}
 
 
+def reviewer_cell(row: dict) -> str:
+    """The table's reviewer column: its class, ``*`` when privileged, ``-`` without review."""
+    if row["reviewer"] is None:
+        return "-"
+    return row["reviewer"]["class"] + ("*" if row["privileged"] else "")
+
+
 def print_table(rows: list[dict]) -> None:
-    print(f"{'protocol':<9} {'success':>8}  {'95% Wilson':<15} {'k̄':>6} {'prop/dec':>8} "
+    print(f"{'protocol':<9} {'reviewer':<16} {'success':>8}  {'95% Wilson':<15} {'k̄':>6} {'prop/dec':>8} "
           f"{'retry-ex':>8} {'exc':>4} {'faults':>6}")
     for r in rows:
         lo, hi = r["wilson_95"]
         k = "-" if r["mean_approved_horizon"] is None else f"{r['mean_approved_horizon']:.2f}"
         ppd = "-" if r["proposals_per_decision"] is None else f"{r['proposals_per_decision']:.2f}"
-        print(f"{r['protocol']:<9} {r['success_rate']:>8.1%}  [{lo:5.1%}, {hi:5.1%}] {k:>6} {ppd:>8} "
-              f"{r['terminations']['retry_exhausted']:>8} {r['terminations']['exception']:>4} "
+        print(f"{r['protocol']:<9} {reviewer_cell(r):<16} {r['success_rate']:>8.1%}  [{lo:5.1%}, {hi:5.1%}] "
+              f"{k:>6} {ppd:>8} {r['terminations']['retry_exhausted']:>8} {r['terminations']['exception']:>4} "
               f"{r['technical_faults']:>6}")
+    if any(r["privileged"] for r in rows):
+        print("* privileged: the reviewer reads simulator state no deployed reviewer has "
+              "(an upper bound, not a deployable result)")
+    for r in rows:
+        if r["reviewer"] is not None:
+            config = ", ".join(f"{k}={v!r}" for k, v in r["reviewer"]["config"].items())
+            print(f"{r['protocol']}: {r['reviewer']['class']}({config})")
 
 
 # ------------------------------------------------------------------------------------------- main

@@ -15,15 +15,26 @@ Reusable by any test that needs a VLM reviewer endpoint::
 
 The script returns a :class:`Reply` (or a ``str``: the assistant content, or a ``dict``: a JSON
 answer object to serialize as the content). A reply can be delayed, be an HTTP error, reset the
-connection, or send an arbitrary (malformed) body. Requests to any path other than
+connection, hang until the client goes away (``server.disconnects`` counts the clients that
+closed a hanging request), or send an arbitrary (malformed) body. Requests to any path other than
 ``/v1/chat/completions``, or without the expected ``Authorization: Bearer <api_key>`` when one is
 set, get 404 / 401 without calling the script. Every request is recorded (thread-safe).
+
+``shape`` makes the server check the request's generation fields as real servers do, answering
+HTTP 400 with an OpenAI-style error body (``{"error": {"message", "type", "param", "code"}}``)
+without calling the script:
+
+* ``"reasoning"`` — OpenAI's reasoning models (GPT-5, o-series): ``max_tokens`` is rejected (use
+  ``max_completion_tokens``), and so is any ``temperature`` other than the default 1;
+* ``"legacy"`` — a server that predates ``max_completion_tokens`` and forbids unknown fields: it
+  is rejected (use ``max_tokens``).
 """
 
 from __future__ import annotations
 
 import json
 import re
+import select
 import socket
 import struct
 import threading
@@ -32,8 +43,10 @@ from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Callable
 
-__all__ = ["OpenAIServer", "RecordedRequest", "Reply", "answer", "completion_body", "request_horizon",
-           "request_images", "request_text"]
+__all__ = ["OpenAIServer", "RecordedRequest", "Reply", "SHAPES", "answer", "completion_body", "request_horizon",
+           "request_images", "request_text", "shape_error"]
+
+SHAPES = (None, "reasoning", "legacy")
 
 
 @dataclass
@@ -45,6 +58,8 @@ class Reply:
     ``body``: raw bytes sent instead of a completion (e.g. malformed JSON).
     ``delay_s``: sleep before answering (longer than the client timeout → a client timeout).
     ``reset``: read the request, then close the connection with a TCP RST and send nothing.
+    ``hang``: never answer; wait until the client closes the connection (counted in
+    ``OpenAIServer.disconnects``) or the server closes.
     """
 
     content: str | None = None
@@ -52,6 +67,7 @@ class Reply:
     body: bytes | None = None
     delay_s: float = 0.0
     reset: bool = False
+    hang: bool = False
     headers: dict[str, str] = field(default_factory=dict)
 
 
@@ -105,18 +121,47 @@ def request_horizon(body: dict) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def _error(message: str, param: str, code: str) -> dict:
+    return {"error": {"message": message, "type": "invalid_request_error", "param": param, "code": code}}
+
+
+def shape_error(body, shape: str | None) -> dict | None:
+    """The HTTP 400 error object a server of ``shape`` answers to request ``body``, or None."""
+    if shape is None or not isinstance(body, dict):
+        return None
+    if shape == "reasoning":
+        if "max_tokens" in body:
+            return _error("Unsupported parameter: 'max_tokens' is not supported with this model. "
+                          "Use 'max_completion_tokens' instead.", "max_tokens", "unsupported_parameter")
+        if body.get("temperature", 1) != 1:
+            return _error(f"Unsupported value: 'temperature' does not support {body['temperature']} with this "
+                          "model. Only the default (1) value is supported.", "temperature", "unsupported_value")
+        return None
+    if shape == "legacy":
+        if "max_completion_tokens" in body:
+            return _error("max_completion_tokens: Extra inputs are not permitted", "max_completion_tokens",
+                          "extra_forbidden")
+        return None
+    raise ValueError(f"shape: expected one of {list(SHAPES)}, got {shape!r}")
+
+
 class OpenAIServer:
     """The scripted server; ``base_url`` is ``http://127.0.0.1:<port>/v1``. Use as a context manager
     (or call :meth:`close`). ``script(body, index) -> Reply | str | dict``."""
 
     def __init__(self, script: Callable[[dict, int], Reply | str | dict], *, api_key: str | None = None,
-                 model: str = "test-model"):
+                 model: str = "test-model", shape: str | None = None):
+        if shape not in SHAPES:
+            raise ValueError(f"shape: expected one of {list(SHAPES)}, got {shape!r}")
         self.script = script
         self.api_key = api_key
         self.model = model
+        self.shape = shape
         self.requests: list[RecordedRequest] = []
         self._lock = threading.Lock()
         self._count = 0
+        self._disconnects = 0
+        self._closing = threading.Event()
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -152,6 +197,9 @@ class OpenAIServer:
                     return self._send(404, b'{"error": {"message": "not found"}}')
                 if server.api_key is not None and self.headers.get("Authorization") != f"Bearer {server.api_key}":
                     return self._send(401, b'{"error": {"message": "invalid api key"}}')
+                error = shape_error(body, server.shape)
+                if error is not None:
+                    return self._send(400, json.dumps(error).encode())
                 reply = server.script(body, index)
                 if isinstance(reply, dict):
                     reply = Reply(content=json.dumps(reply))
@@ -159,6 +207,8 @@ class OpenAIServer:
                     reply = Reply(content=reply)
                 if reply.delay_s:
                     time.sleep(reply.delay_s)
+                if reply.hang:
+                    return self._hang()
                 if reply.reset:
                     self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
                     self.connection.close()
@@ -174,6 +224,22 @@ class OpenAIServer:
                     self._send(reply.status, data, reply.headers)
                 except OSError:  # the client gave up (timed out) meanwhile
                     self.close_connection = True
+
+            def _hang(self):
+                """Answer nothing until the client closes the connection or the server closes."""
+                self.close_connection = True
+                while not server._closing.is_set():
+                    readable, _, _ = select.select([self.connection], [], [], 0.02)
+                    if not readable:
+                        continue
+                    try:  # the request was read in full: readable now means the client left
+                        gone = self.connection.recv(1, socket.MSG_PEEK) == b""
+                    except OSError:
+                        gone = True
+                    if gone:
+                        with server._lock:
+                            server._disconnects += 1
+                        return
 
             def finish(self):
                 try:
@@ -200,7 +266,14 @@ class OpenAIServer:
         with self._lock:
             return self._count
 
+    @property
+    def disconnects(self) -> int:
+        """Clients that closed the connection of a hanging request (``Reply(hang=True)``)."""
+        with self._lock:
+            return self._disconnects
+
     def close(self) -> None:
+        self._closing.set()
         self._httpd.shutdown()
         self._httpd.server_close()
         self._thread.join(timeout=5)

@@ -142,6 +142,8 @@ def test_end_to_end_expert_proposals_and_cli(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "previews" in printed and "copied_current" in printed
     res = json.loads(out_json.read_text())
+    assert res["privileged"] is True and res["reviewer"]["class"] == "ReplayReviewer"
+    assert "reviewer: ReplayReviewer(" in printed and "[PRIVILEGED" in printed
     assert res["proposals"] == 4 and res["common_valid"] == 4
     assert res["failed_prefixes"] + res["qualified_prefixes"] == 16
     # the replay reviewer reproduces its own (monotone) labels exactly, whatever the images say
@@ -160,3 +162,25 @@ def test_cli_bad_vlm_config_fails_before_loading(tmp_path, monkeypatch):
               "--api-key-env", "none"])
     with pytest.raises(SystemExit, match="needs --base-url and --model"):
         main(["diagnose-review", missing, "--reviewer", "vlm"])
+    with pytest.raises(SystemExit, match=r"--timeout-s: expected .* no larger than --deadline-s \(10\), got 20.0"):
+        main(["diagnose-review", missing, "--reviewer", "vlm", "--base-url", "http://127.0.0.1:9/v1",
+              "--model", "m", "--api-key-env", "none", "--deadline-s", "10", "--timeout-s", "20"])
+    with pytest.raises(SystemExit, match="token_field"):
+        main(["diagnose-review", missing, "--reviewer", "vlm", "--base-url", "http://127.0.0.1:9/v1",
+              "--model", "m", "--api-key-env", "none", "--reviewer-option", "token_field=max_new_tokens"])
+
+
+def test_cli_vlm_socket_timeout_defaults_to_the_deadline():
+    from pact_rl.cli import build_parser
+    from pact_rl.collectors.diagnostics import _make_reviewer
+
+    args = build_parser().parse_args(["diagnose-review", "d", "--reviewer", "vlm", "--base-url",
+                                      "http://127.0.0.1:9/v1", "--model", "m", "--api-key-env", "none",
+                                      "--deadline-s", "7"])
+    assert _make_reviewer(args).timeout_s == 7.0
+    args = build_parser().parse_args(["diagnose-review", "d", "--reviewer", "vlm", "--base-url",
+                                      "http://127.0.0.1:9/v1", "--model", "m", "--api-key-env", "none",
+                                      "--deadline-s", "7", "--timeout-s", "2", "--reviewer-option",
+                                      'token_field="max_tokens"', "--reviewer-option", "temperature=0"])
+    rv = _make_reviewer(args)
+    assert (rv.timeout_s, rv.token_field, rv.temperature) == (2.0, "max_tokens", 0.0)

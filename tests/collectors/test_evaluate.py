@@ -6,12 +6,16 @@ import json
 import numpy as np
 import pytest
 
-import pact_rl.collectors.evaluate as ev
+import importlib
+
 from pact_rl.collectors.evaluate import EvalConfig, evaluate, summarize
 from pact_rl.envs import make_env
 from pact_rl.envs.experts.evaluate import wilson_interval
 
 from tests.collectors.exec_helpers import HoldProposer, TableReviewer
+
+# the module itself (``pact_rl.collectors.evaluate`` is the function, as the package exports it)
+ev = importlib.import_module("pact_rl.collectors.evaluate")
 
 SMALL = dict(task="transfer_cube", image_size=32, max_steps=20, progress=False)
 EPISODE_KEYS = {"index", "seed", "episode_seed", "instruction", "success", "steps", "max_stage",
@@ -29,6 +33,10 @@ def test_same_seeds_across_protocols_and_complete_eval_info(tmp_path):
         assert not list(out.glob("*.tmp"))  # written atomically
     fixed, pr = infos["fixed12"], infos["pr"]
     assert fixed["seeds"] == pr["seeds"] == [5, 6, 7]
+    # every eval_info names its reviewer and says whether it is privileged
+    assert fixed["reviewer"] is None and fixed["privileged"] is False
+    assert pr["reviewer"] == {"name": None, "class": "TableReviewer", "config": {}, "privileged": False}
+    assert pr["privileged"] is False
     for a, b in zip(fixed["episodes"], pr["episodes"]):
         assert set(a) == EPISODE_KEYS
         assert (a["seed"], a["episode_seed"], a["instruction"]) == (b["seed"], b["episode_seed"],
@@ -130,6 +138,8 @@ def test_summarize_known_answers():
     (dict(protocol="full", proposer="nope"), "proposer must be one of"),
     (dict(protocol="pr", reviewer="gpt"), "reviewer must be one of"),
     (dict(protocol="pr", reviewer="vlm"), "reviewer 'vlm' needs base_url and model"),
+    (dict(protocol="pr", reviewer="vlm", deadline_s=5.0, reviewer_options={"timeout_s": 6.0}),
+     r"reviewer_options.timeout_s: expected a positive number of seconds no larger than deadline_s \(5\), got 6.0"),
     (dict(protocol="full", cameras=()), "cameras: expected at least one camera"),
     (dict(protocol="full", record=True), "record: recordings are written under out"),
     (dict(protocol="full", proposer_options={"noise": -1}), "noise: expected a finite number >= 0"),
@@ -149,6 +159,12 @@ def test_replay_reviewer_end_to_end_with_recording(tmp_path):
                     proposer_options={"noise": 0.0}, **SMALL)
     ep = info["episodes"][0]
     first = ep["decisions"][0]
+    # the simulator-replay reviewer is labelled privileged, with its configuration
+    assert info["privileged"] is True and info["reviewer"]["privileged"] is True
+    assert info["reviewer"]["name"] == "replay" and info["reviewer"]["class"] == "ReplayReviewer"
+    assert info["reviewer"]["config"]["progress_required"] is False
+    assert info["reviewer"]["config"]["collision_threshold"] == 0.002
+    assert json.loads((tmp_path / "eval_info.json").read_text())["privileged"] is True
     # a noise-free expert prefix is safe: every checkpoint approved by the simulator replay
     assert first["statuses"] == {"4": "A", "8": "A", "12": "A", "16": "A"} and first["k"] == 16
     rrd = tmp_path / ep["recording"]
@@ -176,10 +192,19 @@ def test_cli_evaluate(tmp_path, capsys):
     info = json.loads((tmp_path / "eval_info.json").read_text())
     assert info["seeds"] == [3] and info["config"]["protocol"] == "fixed6"
     assert [d["step"] for d in info["episodes"][0]["decisions"]] == [0, 6]
-    assert "success" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "success" in printed and "reviewer: none (fixed prefix, no review)" in printed
     with pytest.raises(SystemExit):
         main(["evaluate", "--task", "transfer_cube", "--protocol", "pr", "--reviewer", "none",
               "--episodes", "1", "--out", str(tmp_path)])
+    # a socket timeout beyond the review deadline is refused before anything runs
+    with pytest.raises(SystemExit, match=r"--timeout-s: expected .* no larger than --deadline-s \(2\), got 3.0"):
+        main(["evaluate", "--protocol", "pr", "--reviewer", "vlm", "--base-url", "http://127.0.0.1:9/v1",
+              "--model", "m", "--api-key-env", "", "--deadline-s", "2", "--timeout-s", "3",
+              "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--timeout-s: expected"):
+        main(["evaluate", "--protocol", "pr", "--reviewer", "vlm", "--base-url", "http://127.0.0.1:9/v1",
+              "--model", "m", "--deadline-s", "2", "--reviewer-option", "timeout_s=5", "--out", str(tmp_path)])
 
 
 def test_config_round_trip():
@@ -187,7 +212,7 @@ def test_config_round_trip():
     assert cfg.to_json()["reviewer"] == "replay" and cfg.to_json()["cameras"] == ["top"]
 
 
-def test_recipe_smoke_matched_protocols(tmp_path):
+def test_recipe_smoke_matched_protocols(tmp_path, capsys):
     import importlib.util
     from pathlib import Path
 
@@ -205,6 +230,14 @@ def test_recipe_smoke_matched_protocols(tmp_path):
     for protocol in ("fixed6", "pr"):
         assert json.loads((tmp_path / protocol / "eval_info.json").read_text())["seeds"] == [4]
     assert (tmp_path / "summary.json").exists()
+    # every row names its reviewer; the simulator-replay reviewer is marked privileged in the table
+    fixed6, pr = summary["protocols"]
+    assert fixed6["reviewer"] is None and fixed6["privileged"] is False
+    assert pr["reviewer"]["class"] == "ReplayReviewer" and pr["privileged"] is True
+    assert json.loads((tmp_path / "summary.json").read_text())["protocols"][1]["privileged"] is True
+    printed = capsys.readouterr().out
+    assert "ReplayReviewer*" in printed and "* privileged: the reviewer reads simulator state" in printed
+    assert "pr: ReplayReviewer(progress_required=False" in printed
     with pytest.raises(ValueError, match="unknown field 'eval.episode'"):
         recipe.main(["--out", str(tmp_path), "--set", "eval.episode=3"])
 
@@ -224,10 +257,22 @@ def test_vlm_reviewer_end_to_end_through_the_cli(tmp_path, monkeypatch):
         rc = main(["evaluate", "--task", "transfer_cube", "--protocol", "pr", "--reviewer", "vlm",
                    "--base-url", server.base_url, "--model", "test-model",
                    "--api-key-env", "PACT_TEST_KEY", "--episodes", "1", "--max-steps", "10",
-                   "--image-size", "32", "--out", str(tmp_path), "--quiet", "--noise", "0.0"])
+                   "--image-size", "32", "--out", str(tmp_path), "--quiet", "--noise", "0.0",
+                   "--deadline-s", "20", "--timeout-s", "15",
+                   "--reviewer-option", 'token_field="max_tokens"', "--reviewer-option", "temperature=0"])
         n_requests = server.count
+        bodies = [r.body for r in server.requests]
     assert rc == 0
+    assert all(b["max_tokens"] == 16384 and b["temperature"] == 0 and "max_completion_tokens" not in b
+               for b in bodies)  # --reviewer-option reaches the reviewer
     info = json.loads((tmp_path / "eval_info.json").read_text())
+    # the reviewer is named with its configuration (the key's variable name, never the key)
+    assert info["privileged"] is False and info["reviewer"]["class"] == "VLMReviewer"
+    cfg = info["reviewer"]["config"]
+    assert (cfg["url"], cfg["model"], cfg["api_key_env"]) == (server.base_url + "/chat/completions",
+                                                             "test-model", "PACT_TEST_KEY")
+    assert (cfg["timeout_s"], cfg["token_field"], cfg["temperature"]) == (15.0, "max_tokens", 0.0)
+    assert "sk-test" not in (tmp_path / "eval_info.json").read_text()
     first = info["episodes"][0]["decisions"][0]
     assert first["faults"] == 1 and first["proposals"] == 2 and first["k"] == 8
     assert first["attempts"][0]["exception"].startswith("transport:")

@@ -89,15 +89,13 @@ def test_fault_injection(monkeypatch):
     prev = {"top": rng.integers(0, 256, (16, 3, 8, 8), dtype=np.uint8)}
     with OpenAIServer(script, api_key="sk-fault-injection") as server:
         rv = VLMReviewer(server.base_url, "test-model", api_key_env="PACT_FI_KEY", timeout_s=CLIENT_TIMEOUT_S)
-        pool = cf.ThreadPoolExecutor(max_workers=48)
 
         def one(p):
             return review_proposal(rv, instruction=f"proposal {p}: transfer the cube", current=cur, previews=prev,
-                                   deadline_s=DEADLINE_S, executor=pool)
+                                   deadline_s=DEADLINE_S)
 
         with cf.ThreadPoolExecutor(max_workers=12) as outer:  # 12 proposals in flight at once
             reviews = list(outer.map(one, range(N_PROPOSALS)))
-        pool.shutdown(wait=True)
         n_requests = server.count
 
     assert n_requests >= 1000

@@ -164,15 +164,6 @@ def test_invalid_answers_are_faults(bad):
     assert pr.k == 0 and pr.faults == {12: "invalid"} and pr.exception.startswith("invalid:")
 
 
-def test_shared_executor_is_reused_and_left_open():
-    pool = cf.ThreadPoolExecutor(max_workers=8)
-    rv = Scripted({h: A for h in (4, 8, 12, 16)})
-    for _ in range(3):
-        assert run(rv, executor=pool).k == 16
-    assert pool.submit(lambda: 1).result() == 1
-    pool.shutdown()
-
-
 def test_bad_inputs_raise_before_any_request():
     rv = Scripted({h: A for h in (4, 8, 12, 16)})
     cur, prev = frames()

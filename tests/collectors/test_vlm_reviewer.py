@@ -61,7 +61,9 @@ def test_config_errors_are_clear(monkeypatch, key_env):
     with pytest.raises(ValueError, match="model"):
         VLMReviewer("http://127.0.0.1:1/v1", " ", api_key_env=key_env)
     for kw, field in [(dict(timeout_s=0), "timeout_s"), (dict(temperature=3), "temperature"),
-                      (dict(max_tokens=4), "max_tokens"), (dict(image_format="gif"), "image_format"),
+                      (dict(temperature="0"), "temperature"), (dict(temperature=True), "temperature"),
+                      (dict(max_tokens=4), "max_tokens"), (dict(token_field="max_new_tokens"), "token_field"),
+                      (dict(image_format="gif"), "image_format"),
                       (dict(response_format="xml"), "response_format"),
                       (dict(extra_headers={"X": 1}), "extra_headers")]:
         with pytest.raises(ValueError, match=field):
@@ -80,7 +82,11 @@ def test_request_content_and_headers(key_env):
         assert rec.path == "/v1/chat/completions" and rec.headers["Authorization"] == f"Bearer {SECRET}"
         assert rec.headers["X-Org"] == "lab"
         body = rec.body
-        assert body["model"] == "test-model" and body["temperature"] == 0
+        assert body["model"] == "test-model"
+        # the default request shape: what reasoning models accept (no temperature, the budget as
+        # max_completion_tokens, large enough for their reasoning tokens)
+        assert "temperature" not in body and "max_tokens" not in body
+        assert body["max_completion_tokens"] == 16384
         assert body["response_format"]["type"] == "json_schema"
         schema = body["response_format"]["json_schema"]["schema"]
         assert schema["required"] == ["status", "blocked_checkpoint", "reason"]
@@ -223,6 +229,74 @@ def test_veto_at_4_cancels_slow_requests_through_the_server(key_env):
         pr = review_proposal(reviewer(server, key_env, timeout_s=3), instruction="x", current=cur,
                              previews=prev, deadline_s=5)
         assert pr.k == 0 and pr.exception is None and pr.cancelled == (8, 12, 16) and pr.latency_s < 1.2
+
+
+# ------------------------------------------------------------------------- request shapes
+@pytest.mark.parametrize("kw,shape,ok", [
+    ({}, "reasoning", True),  # the default is what OpenAI's reasoning models accept
+    (dict(temperature=1), "reasoning", True),  # their default temperature is accepted
+    (dict(token_field="max_tokens"), "reasoning", False),
+    (dict(temperature=0), "reasoning", False),
+    ({}, "legacy", False),  # an old server that only knows max_tokens
+    (dict(token_field="max_tokens", temperature=0), "legacy", True),
+    ({}, None, True),
+    (dict(token_field="max_tokens", temperature=0), None, True),
+])
+def test_request_shapes_against_servers_that_check_them(key_env, kw, shape, ok):
+    with OpenAIServer(lambda body, i: answer("approve"), api_key=SECRET, shape=shape) as server:
+        rv = reviewer(server, key_env, **kw)
+        if ok:
+            assert rv.review(request()).status == "A" and server.count == 1
+            body = server.requests[0].body
+            assert body[kw.get("token_field", "max_completion_tokens")] == 16384
+            assert body.get("temperature") == kw.get("temperature")
+            return
+        with pytest.raises(ReviewFault) as e:
+            rv.review(request())
+        msg = str(e.value)
+        assert e.value.kind == "transport" and msg.startswith("transport: HTTP 400 from ") and SECRET not in msg
+        # the server's own explanation is in the fault reason, with the parameter it names
+        want = {"reasoning": ("'max_tokens' is not supported" if "token_field" in kw
+                              else "'temperature' does not support 0"),
+                "legacy": "max_completion_tokens: Extra inputs are not permitted"}[shape]
+        assert want in msg and "param " in msg, msg
+
+
+def test_400_body_is_shown_and_redacted(key_env):
+    def echo(body, i):
+        return Reply(status=400, body=json.dumps({"error": {
+            "message": f"Invalid image. (your header was Bearer {SECRET})", "type": "invalid_request_error",
+            "param": "messages", "code": "invalid_image"}}).encode())
+
+    with OpenAIServer(echo) as server:
+        with pytest.raises(ReviewFault) as e:
+            reviewer(server, key_env).review(request())
+    msg = str(e.value)
+    assert "HTTP 400" in msg and "Invalid image." in msg and "param 'messages'" in msg
+    assert "code 'invalid_image'" in msg and SECRET not in msg and "[redacted]" in msg
+
+
+def test_an_answer_cut_off_by_the_budget_says_so(key_env):
+    cut = json.dumps({"choices": [{"index": 0, "finish_reason": "length",
+                                   "message": {"role": "assistant", "content": ""}}],
+                      "usage": {"completion_tokens": 64, "completion_tokens_details": {"reasoning_tokens": 64}}})
+    with OpenAIServer(lambda body, i: Reply(body=cut.encode())) as server:
+        with pytest.raises(ReviewFault) as e:
+            reviewer(server, key_env, max_tokens=64).review(request())
+    assert e.value.kind == "invalid"
+    assert "cut off by the completion budget (max_completion_tokens=64; 64 completion tokens, 64 of them " \
+           "reasoning tokens)" in str(e.value)
+
+
+def test_config_and_describe_have_no_secrets(key_env):
+    rv = VLMReviewer("http://127.0.0.1:1/v1", "m", api_key_env=key_env, extra_headers={"X-Api-Key": SECRET})
+    d = rv.describe()
+    assert d["class"] == "VLMReviewer" and d["privileged"] is False
+    assert d["config"] == {"url": "http://127.0.0.1:1/v1/chat/completions", "model": "m", "api_key_env": key_env,
+                           "timeout_s": 60.0, "temperature": None, "max_tokens": 16384,
+                           "token_field": "max_completion_tokens", "image_format": "png",
+                           "response_format": "json_schema", "extra_headers": ["X-Api-Key"]}
+    assert SECRET not in json.dumps(d) and SECRET not in repr(rv)
 
 
 def test_completion_body_helper_roundtrips():
