@@ -281,6 +281,11 @@ def write_json_atomic(path: Path, payload: dict) -> None:
         raise
 
 
+def _config_default(o):
+    """JSON for a reviewer configuration value: numbers and arrays as such, anything else as repr."""
+    return _json_default(o) if isinstance(o, (np.generic, np.ndarray, torch.Tensor)) else repr(o)
+
+
 def _json_default(o):
     if isinstance(o, np.generic):
         return o.item()
@@ -359,13 +364,19 @@ def _build_reviewer(cfg: EvalConfig):
 
 
 def reviewer_record(cfg: EvalConfig, reviewer, facts: bool) -> dict | None:
-    """``eval_info.json``'s ``reviewer``: name, class, configuration (no secrets) and whether it
-    is privileged (a privileged reviewer class, or any reviewer given the simulator facts)."""
+    """``eval_info.json``'s ``reviewer``: name, class, configuration (no secrets; values JSON
+    cannot hold are written as their ``repr``) and whether it is privileged (a privileged
+    reviewer class, or any reviewer given the simulator facts)."""
     if reviewer is None:
         return None
     described = reviewer.describe()
+    config = described.get("config", {})
+    if not isinstance(config, dict):
+        raise TypeError(f"reviewer: {type(reviewer).__name__}.config() must return a dict, got "
+                        f"{type(config).__name__}")
+    config = json.loads(json.dumps(config, default=_config_default))
     return {"name": cfg.reviewer if isinstance(cfg.reviewer, str) else None, "class": described["class"],
-            "config": described["config"], "privileged": bool(described["privileged"] or facts)}
+            "config": config, "privileged": bool(described["privileged"] or facts)}
 
 
 def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
@@ -399,7 +410,8 @@ def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
     proposer = _build_proposer(cfg)
     reviewer, facts = _build_reviewer(cfg)
     try:
-        return _run(cfg, proposer, reviewer, facts, out)
+        record = reviewer_record(cfg, reviewer, facts)  # before any episode: a bad reviewer fails here
+        return _run(cfg, proposer, reviewer, facts, record, out)
     finally:  # close what was built here; objects passed in belong to the caller
         if reviewer is not None and isinstance(cfg.reviewer, str):
             reviewer.close()
@@ -408,7 +420,7 @@ def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
             close()
 
 
-def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, out: Path | None) -> dict:
+def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | None, out: Path | None) -> dict:
     from tqdm import tqdm
 
     action_dim = 14 if cfg.action_mode == "joint" else 16
@@ -562,7 +574,6 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, out: Path | None
         planner.close()
 
     episodes = [results[i] for i in range(cfg.episodes)]
-    record = reviewer_record(cfg, reviewer, privileged)
     info = {"config": cfg.to_json(), "reviewer": record,
             "privileged": bool(record is not None and record["privileged"]),
             "seeds": seeds, "wall_s": time.perf_counter() - t_start,

@@ -308,3 +308,30 @@ def test_env_failure_is_counted_and_the_env_rebuilt(monkeypatch):
     assert e0["termination"] == "exception" and e0["exception"].startswith("env step: BrokenPipeError")
     assert e0["steps"] == 3 and e1["termination"] == "timeout" and e1["steps"] == 20
     assert info["aggregate"]["loop_faults"] == 1 and info["aggregate"]["exception_terminations"] == 1
+
+
+def test_reviewer_record_is_json_and_checked_before_any_episode(monkeypatch):
+    from pathlib import Path
+
+    from tests.collectors.exec_helpers import TableReviewer
+
+    class Configured(TableReviewer):
+        def config(self):
+            return {"root": Path("/tmp/x"), "scale": np.float32(0.5), "n": 3}
+
+    class Broken(TableReviewer):
+        def config(self):
+            return ["not", "a", "dict"]
+
+    cfg = EvalConfig(protocol="pr", reviewer=Configured({}, 8), **SMALL)
+    record = ev.reviewer_record(cfg, cfg.reviewer, False)
+    assert record == {"name": None, "class": "Configured", "privileged": False,
+                      "config": {"root": repr(Path("/tmp/x")), "scale": 0.5, "n": 3}}
+    assert ev.reviewer_record(cfg, cfg.reviewer, True)["privileged"] is True  # given the simulator facts
+
+    def no_env(*a, **k):
+        raise AssertionError("an env was built")
+
+    monkeypatch.setattr(ev, "make_batched_env", no_env)
+    with pytest.raises(TypeError, match=r"Broken.config\(\) must return a dict, got list"):
+        evaluate(protocol="pr", reviewer=Broken({}, 8), **SMALL)
