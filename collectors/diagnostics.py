@@ -308,7 +308,7 @@ def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--deadline-s", type=float, default=120.0,
                    help="deadline of each review request, from when it starts (seconds)")
     p.add_argument("--reviewer-option", type=_option, action="append", metavar="KEY=VALUE",
-                   help="extra reviewer argument (JSON value), repeatable, e.g. token_field=\"max_tokens\" "
+                   help="extra reviewer argument (JSON value), repeatable, e.g. token_field=max_tokens "
                         "temperature=0 for vlm")
     p.add_argument("--conditions", nargs="+", default=list(INPUT_CONDITIONS), choices=INPUT_CONDITIONS)
     p.add_argument("--json", default=None, help="write the full result to this JSON file")

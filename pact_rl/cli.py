@@ -258,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-s", type=float, default=None,
                    help="vlm: socket timeout of one request, at most --deadline-s (default: the deadline)")
     p.add_argument("--reviewer-option", type=_option, action="append", metavar="KEY=VALUE",
-                   help="extra reviewer argument (JSON value), repeatable, e.g. token_field=\"max_tokens\" "
+                   help="extra reviewer argument (JSON value), repeatable, e.g. token_field=max_tokens "
                         "temperature=0 max_tokens=4096 for vlm")
     p.add_argument("--inputs", default="previews", choices=("previews", "current_only", "copied_current"))
     p.add_argument("--max-resamples", type=int, default=3)
