@@ -72,6 +72,11 @@ class FlowConfig:
         num_views: V, cameras per future observation.
         latent_tokens: K, codec latents per image.
         latent_dim: d_v, channels per codec latent.
+        latent_group: G, codec latents per visual position (DiT's patch size, over the 1-D latent
+            sequence): the G consecutive latents ``[G, d_v]`` of a slot group enter as one ``G*d_v``
+            vector and the visual head emits ``G*d_v`` again, so a transition block holds ``V*K/G``
+            visual positions. ``1`` is the paper (one position per latent). The forecast is still
+            all K latents; only the flow transformer's sequence is shorter.
         action_dim: d_a, action channels (14 for the bimanual ViperX arms).
         context_dim: D_c, width of the history/language context h_t.
         width, depth, heads: transformer width W, layers and attention heads.
@@ -84,6 +89,7 @@ class FlowConfig:
     num_views: int = 1
     latent_tokens: int = 32
     latent_dim: int = 16
+    latent_group: int = 1
     action_dim: int = 14
     context_dim: int = 128
     width: int = 256
@@ -94,8 +100,8 @@ class FlowConfig:
 
     def __post_init__(self) -> None:
         check_variant(self.variant, "FlowConfig.variant")
-        for name in ("horizon", "num_views", "latent_tokens", "latent_dim", "action_dim", "context_dim",
-                     "width", "depth", "heads", "time_dim"):
+        for name in ("horizon", "num_views", "latent_tokens", "latent_dim", "latent_group", "action_dim",
+                     "context_dim", "width", "depth", "heads", "time_dim"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 raise TypeError(f"FlowConfig.{name}: expected an int, got {value!r} ({type(value).__name__})")
@@ -106,6 +112,9 @@ class FlowConfig:
             raise ValueError(f"FlowConfig.mlp_ratio: expected a finite number > 0, got {ratio!r}")
         if self.width % self.heads:
             raise ValueError(f"FlowConfig.width: expected a multiple of heads={self.heads}, got {self.width}")
+        if self.latent_tokens % self.latent_group:
+            raise ValueError(f"FlowConfig.latent_group: expected a divisor of latent_tokens={self.latent_tokens}, "
+                             f"got {self.latent_group}")
         if self.time_dim % 2:
             raise ValueError(f"FlowConfig.time_dim: expected an even int (sin and cos halves), got {self.time_dim}")
 
@@ -115,9 +124,14 @@ class FlowConfig:
         return self.variant != "action_only"
 
     @property
+    def visual_slots(self) -> int:
+        """Visual positions per view and transition: ``K / G``."""
+        return self.latent_tokens // self.latent_group
+
+    @property
     def sequence_length(self) -> int:
-        """L, positions of the training sequence: ``T*(1+V*K)``, or ``T`` for ``action_only``."""
-        return self.horizon * (1 + self.num_views * self.latent_tokens) if self.has_visual else self.horizon
+        """L, positions of the training sequence: ``T*(1+V*K/G)``, or ``T`` for ``action_only``."""
+        return self.horizon * (1 + self.num_views * self.visual_slots) if self.has_visual else self.horizon
 
     @classmethod
     def tiny(cls, **overrides) -> "FlowConfig":
@@ -126,8 +140,12 @@ class FlowConfig:
         # has K=32), so pairs and previews mean the same as in the paper; one view keeps L = 16*33 =
         # 528 positions at ~2 s per training step, where three views (L = 1,552) cost ~11 s.
         # num_views is a field: tiny(num_views=3) runs the paper's camera rig at that price.
+        # latent_group=4 (the paper: 1): four consecutive codec latents per visual position, so a
+        # transition block is 1 + 8 positions and L = 144 instead of 528. Measured (flow training
+        # step alone, batch 32, bf16, 2 threads, codec run paused): 0.80 s at G=4 vs 3.7 s at G=2
+        # vs 5.1-7.9 s at G=1 -- attention is quadratic in L; the K=32 latents and previews stay.
         return cls(**{**dict(variant="joint", horizon=16, num_views=1, latent_tokens=32, latent_dim=16,
-                             action_dim=14, context_dim=128, width=256, depth=4, heads=4, mlp_ratio=4.0,
+                             latent_group=4, action_dim=14, context_dim=128, width=256, depth=4, heads=4, mlp_ratio=4.0,
                              time_dim=256), **overrides})
 
     @classmethod
@@ -326,9 +344,9 @@ class FlowTransformer(nn.Module):
         self.modality_embed = nn.Embedding(2, W)
         self.transition_embed = nn.Embedding(cfg.horizon, W)
         if cfg.has_visual:
-            self.latent_in = nn.Linear(cfg.latent_dim, W)
+            self.latent_in = nn.Linear(cfg.latent_group * cfg.latent_dim, W)
             self.view_embed = nn.Embedding(cfg.num_views, W)
-            self.slot_embed = nn.Embedding(cfg.latent_tokens, W)
+            self.slot_embed = nn.Embedding(cfg.visual_slots, W)
         self.time_mlp = nn.Sequential(nn.Linear(cfg.time_dim, W), nn.SiLU(), nn.Linear(W, W))
         self.context_norm = nn.LayerNorm(cfg.context_dim)
         self.blocks = nn.ModuleList(FlowBlock(W, cfg.context_dim, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
@@ -336,9 +354,9 @@ class FlowTransformer(nn.Module):
         self.final_modulation = nn.Linear(W, 2 * W)
         self.head_action = nn.Linear(W, cfg.action_dim)  # g_a
         if cfg.has_visual:
-            self.head_visual = nn.Linear(W, cfg.latent_dim)  # g_v
+            self.head_visual = nn.Linear(W, cfg.latent_group * cfg.latent_dim)  # g_v
 
-        T, V, K = cfg.horizon, cfg.num_views, cfg.latent_tokens
+        T, V, K = cfg.horizon, cfg.num_views, cfg.visual_slots  # the layout's slots are latent groups
         self._register_layout("", position_layout(T, V, K, cfg.variant), cfg.variant)
         self._register_layout("action_", position_layout(T, V, K, "action_only"), "action_only")
         self.reset_parameters()
@@ -353,7 +371,7 @@ class FlowTransformer(nn.Module):
 
     @property
     def layout(self) -> PositionLayout:
-        """Layout of the training sequence (``position_layout(T, V, K, variant)``)."""
+        """Layout of the training sequence (``position_layout(T, V, K / G, variant)``)."""
         return self._layout("")
 
     @property
@@ -460,8 +478,9 @@ class FlowTransformer(nn.Module):
         layout, mask = self._layout(prefix), getattr(self, f"_{prefix}mask")
 
         x = self.action_in(actions)  # [B, T, W]
-        if full:
-            z = self.latent_in(latents).flatten(2, 3)  # [B, T, V*K, W], view-major then slot
+        S = cfg.visual_slots
+        if full:  # G consecutive latents per position: [B, T, V, K, d] -> [B, T, V, K/G, G*d]
+            z = self.latent_in(latents.reshape(B, T, V, S, -1)).flatten(2, 3)  # [B, T, V*K/G, W], view-major
             x = torch.cat([x[:, :, None], z], dim=2).flatten(1, 2)  # [B, T*(1+V*K), W], the layout order
         x = x + self.position_embedding(layout)  # [B, L, W]
         c = F.silu(self.time_mlp(flow_time_embedding(s, cfg.time_dim)))  # [B, W]
@@ -471,9 +490,9 @@ class FlowTransformer(nn.Module):
         h = _modulate(self.final_norm(x), shift, scale)  # [B, L, W]
         if not full:
             return self.head_action(h), None
-        h = h.view(B, T, 1 + V * K, -1)
+        h = h.view(B, T, 1 + V * S, -1)
         v_a = self.head_action(h[:, :, 0])  # [B, T, d_a]
-        v_v = self.head_visual(h[:, :, 1:]).view(B, T, V, K, cfg.latent_dim)  # [B, T, V, K, d_v]
+        v_v = self.head_visual(h[:, :, 1:]).reshape(B, T, V, K, cfg.latent_dim)  # [B, T, V, K, d_v]
         return v_a, v_v
 
 

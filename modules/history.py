@@ -32,6 +32,12 @@ sits at the end (never a fully masked causal row) and the instruction tokens, un
 attention, read the whole history. M-RoPE position ids are HF's ``get_rope_index`` for this layout
 (computed once: with right padding every sample's real tokens get the same positions).
 ``("context", "hidden")`` is the LM's last hidden state (after its final norm), zero at padding.
+
+Optional proprioceptive state (``config.state_dim > 0``; off in the paper preset): the current
+``("observation", "state")`` in physical units is normalized with ``state_normalizer`` (fitted on
+the train split, saved with the encoder) and a linear layer embeds it as one more context token,
+appended after the LM's hidden states (``L_c`` grows by 1). ACT and pi0, the policies users compare
+against, read the state the same way: as tokens beside the images.
 """
 
 from __future__ import annotations
@@ -59,6 +65,7 @@ from pact_rl.modules.history_config import (
     history_tokens,
     parse_allocation,
 )
+from pact_rl.modules.history_attention import register_packed_attention
 from pact_rl.modules.history_features import CodecPatchFeatures, DINOv3Features, PatchFeatureBackend
 from pact_rl.modules.history_qwen import (
     byte_tokenizer,
@@ -92,6 +99,7 @@ HISTORY_FEATURES = ("history", "features")
 INSTRUCTION_KEY = "language_instruction"
 CONTEXT_HIDDEN = ("context", "hidden")
 CONTEXT_MASK = ("context", "mask")
+STATE_KEY = ("observation", "state")
 
 _FORMAT = "pact_rl.history_encoder/1"
 
@@ -121,7 +129,11 @@ class CompressionBranches(nn.Module):
             raise ValueError(f"r: expected one of {RESOLUTIONS}, got {r!r}")
         if x.ndim != 4 or tuple(x.shape[2:]) != (BRANCH_GRID, BRANCH_GRID):
             raise ValueError(f"x: expected [n, C, {BRANCH_GRID}, {BRANCH_GRID}], got {list(x.shape)}")
-        return self.branches[f"q{r}"](x)
+        # float32 on purpose: on CPU the bf16 convolution backward took 2 s per branch for a batch of
+        # 32 windows where float32 takes ~0.2 s (recipes/benchmark_train.py --profile); autocast would
+        # cast the convs to bf16, so it is switched off here and the weights' dtype is used.
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return self.branches[f"q{r}"](x.to(self.branches["q16"].weight.dtype))
 
 
 def grid_to_tokens(x: torch.Tensor) -> torch.Tensor:
@@ -172,6 +184,8 @@ class HistoryEncoder(TensorDictModuleBase):
         features: a prebuilt frozen backend (e.g. around the codec just trained); else from config.
         qwen: a prebuilt ``Qwen3VLModel``; else from config. Its pixel patch embedding is removed.
         tokenizer: the tokenizer matching ``qwen``; else from config.
+        state_normalizer: the ``pact_rl.data.normalizers.Normalizer`` of the state (``state_dim > 0``);
+            ``None`` until the recipe fits one (then the state enters unnormalized).
 
     Examples:
         >>> import torch
@@ -185,7 +199,7 @@ class HistoryEncoder(TensorDictModuleBase):
     """
 
     def __init__(self, config: HistoryEncoderConfig | None = None, *, features: PatchFeatureBackend | None = None,
-                 qwen=None, tokenizer=None):
+                 qwen=None, tokenizer=None, state_normalizer=None):
         super().__init__()
         if config is None:
             config = HistoryEncoderConfig.tiny()
@@ -208,6 +222,8 @@ class HistoryEncoder(TensorDictModuleBase):
         # The pixel patch embedding (Conv3d over 16x16 pixel patches) is replaced by the backend + Q_r:
         # the visual transformer now receives Q_r's output tokens as its "pixel_values" [tokens, W].
         qwen.visual.patch_embed = nn.Identity()
+        if config.vision_attention == "packed":  # see history_attention.py; the LM keeps its own
+            qwen.visual.config._attn_implementation = register_packed_attention()
         self.qwen = qwen
         if tokenizer is None:
             tokenizer = load_tokenizer(config.qwen_path) if config.qwen_path else byte_tokenizer()
@@ -219,8 +235,12 @@ class HistoryEncoder(TensorDictModuleBase):
         self.schedule = allocation_schedule(config.allocation)
         self._groups = _groups(self.schedule)
         self._build_template()
+        self.state_normalizer = state_normalizer
+        if config.state_dim:
+            self.state_embed = nn.Linear(config.state_dim, self.context_dim)
 
-        self.in_keys = [(*HISTORY_IMAGE, c) for c in config.cameras] + [INSTRUCTION_KEY]
+        self.in_keys = [(*HISTORY_IMAGE, c) for c in config.cameras] + [INSTRUCTION_KEY] + (
+            [STATE_KEY] if config.state_dim else [])
         self.feature_keys = [(*HISTORY_FEATURES, c) for c in config.cameras]
         self.out_keys = [CONTEXT_HIDDEN, CONTEXT_MASK]
         self.to(dtype)
@@ -240,7 +260,7 @@ class HistoryEncoder(TensorDictModuleBase):
         grid_thw = torch.tensor(grid, dtype=torch.long)
         with torch.no_grad():
             positions, _ = self.qwen.get_rope_index(template, mm_types, image_grid_thw=grid_thw)  # [3, 1, L_c]
-        assert template.shape[1] == cfg.context_length
+        assert template.shape[1] == cfg.lm_length
         self.register_buffer("image_ids", image_ids, persistent=False)  # [L_img]
         self.register_buffer("grid_thw", grid_thw, persistent=False)  # [N*V, 3] per sample
         self.register_buffer("position_ids", positions, persistent=False)  # [3, 1, L_c]
@@ -361,6 +381,21 @@ class HistoryEncoder(TensorDictModuleBase):
         hidden = out.last_hidden_state.float() * mask[..., None]
         return hidden, mask
 
+    def _append_state(self, td: TensorDictBase, lead: torch.Size, hidden: torch.Tensor, mask: torch.Tensor):
+        """Append the embedded, normalized current state as one context token."""
+        d = self.config.state_dim
+        state = td.get(STATE_KEY, None)
+        if not isinstance(state, torch.Tensor) or not state.is_floating_point() or tuple(state.shape) != (*lead, d):
+            got = f"{state.dtype} {list(state.shape)}" if isinstance(state, torch.Tensor) else type(state).__name__
+            raise ValueError(f"{STATE_KEY}: expected the current state, float [*B, {d}] = {[*lead, d]} "
+                             f"(HistoryEncoderConfig.state_dim={d}), got {got}")
+        state = state.reshape(-1, d).float()
+        if self.state_normalizer is not None:
+            state = self.state_normalizer.normalize(state)
+        token = self.state_embed(state.to(self.state_embed.weight.dtype)).float()[:, None]  # [n, 1, D]
+        ones = torch.ones(mask.shape[0], 1, dtype=torch.bool, device=mask.device)
+        return torch.cat([hidden, token], dim=1), torch.cat([mask, ones], dim=1)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         lead = tensordict.batch_size
         n = math.prod(lead)
@@ -369,6 +404,8 @@ class HistoryEncoder(TensorDictModuleBase):
         feats = torch.stack([self._camera_features(tensordict, c, lead, keys) for c in self.config.cameras],
                             dim=2)  # [n, N, V, C, 16, 16]
         hidden, mask = self.encode(feats, self._instructions(tensordict, n))
+        if self.config.state_dim:
+            hidden, mask = self._append_state(tensordict, lead, hidden, mask)
         tensordict.set(CONTEXT_HIDDEN, hidden.reshape(*lead, *hidden.shape[1:]))
         tensordict.set(CONTEXT_MASK, mask.reshape(*lead, mask.shape[-1]))
         return tensordict
@@ -436,6 +473,8 @@ def save_history_encoder(path: str | os.PathLike, encoder: HistoryEncoder) -> Pa
     tmp = root / f".model.safetensors.tmp{os.getpid()}"
     save_file(state, str(tmp))
     os.replace(tmp, root / "model.safetensors")
+    if encoder.state_normalizer is not None:
+        encoder.state_normalizer.save(root / "state_normalizer.json")
     info = {"format": _FORMAT, "config": encoder.config.to_dict(), "backend": backend}
     (root / "history_encoder.json").write_text(json.dumps(info, indent=2) + "\n")
     return root
@@ -465,7 +504,11 @@ def load_history_encoder(path: str | os.PathLike, map_location: str | torch.devi
         else:
             features = CodecPatchFeatures(TiTokVAE(CodecConfig.from_dict(info["backend"]["codec"])))
         qwen = _random_qwen(config, AutoConfig.from_pretrained(root / "qwen", local_files_only=True))
-    encoder = HistoryEncoder(config, features=features, qwen=qwen, tokenizer=load_tokenizer(str(root / "qwen")))
+    from pact_rl.data.normalizers import Normalizer
+
+    norm_file = root / "state_normalizer.json"
+    encoder = HistoryEncoder(config, features=features, qwen=qwen, tokenizer=load_tokenizer(str(root / "qwen")),
+                             state_normalizer=Normalizer.load(norm_file) if norm_file.exists() else None)
     state = load_file(str(weights), device=str(map_location))
     missing, unexpected = encoder.load_state_dict(state, strict=False)
     if missing or unexpected:

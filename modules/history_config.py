@@ -31,6 +31,7 @@ RESOLUTIONS = (4, 8, 16)  # r of Q_r, for the a / b / c frames of an allocation
 BRANCH_GRID = 16  # every backend's grid is resampled to 16 x 16 before the branches
 MERGE = 2  # Qwen3-VL's spatial merge (2 x 2 -> 1 token); r x r features -> (r / 2)^2 tokens
 TOKENS_PER_IMAGE = {r: (r // MERGE) ** 2 for r in RESOLUTIONS}  # {4: 4, 8: 16, 16: 64}
+VISION_ATTENTION = ("packed", "per_image")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 PAPER_CAMERAS = ("top", "left_wrist", "right_wrist")  # pact_rl.envs.base.CAMERAS (overhead + two wrists)
 
@@ -95,6 +96,15 @@ class HistoryEncoderConfig:
         dtype: parameter dtype of the whole encoder, ``"float32"`` or ``"bfloat16"`` (the context
             output is float32 either way).
         attn_implementation: HF attention backend (``"sdpa"``, ``"eager"``, ``"flash_attention_2"``).
+        vision_attention: how the Qwen3-VL visual transformer attends within its packed images:
+            ``"packed"`` (one batched SDPA call per image length, ``history_attention.py``; the
+            default: 512 per-image calls per layer were the CPU encoder's main cost) or
+            ``"per_image"`` (HF's own path for ``attn_implementation``: one call per image with
+            sdpa/eager, varlen kernels with flash attention).
+        state_dim: width of the optional proprioceptive input ``("observation", "state")`` (the
+            current joint state, 14 for the ViperX pair); ``0`` = none (the paper). When set, the
+            state, normalized with the train split's statistics (``HistoryEncoder.state_normalizer``),
+            is embedded by a linear layer as one extra context token after the LM's hidden states.
     """
 
     cameras: tuple[str, ...] = ("top",)
@@ -109,6 +119,8 @@ class HistoryEncoderConfig:
     max_instruction_tokens: int = 128
     dtype: str = "float32"
     attn_implementation: str = "sdpa"
+    vision_attention: str = "packed"
+    state_dim: int = 0
 
     def __post_init__(self) -> None:
         cams = self.cameras
@@ -122,6 +134,9 @@ class HistoryEncoderConfig:
         if self.features not in FEATURE_BACKENDS:
             raise ValueError(f"HistoryEncoderConfig.features: expected one of {list(FEATURE_BACKENDS)}, "
                              f"got {self.features!r}")
+        if isinstance(self.state_dim, bool) or not isinstance(self.state_dim, int) or self.state_dim < 0:
+            raise ValueError(f"HistoryEncoderConfig.state_dim: expected an int >= 0 (0 = no state input), "
+                             f"got {self.state_dim!r}")
         for name in ("image_size", "max_instruction_tokens"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -140,6 +155,9 @@ class HistoryEncoderConfig:
             raise ValueError(f"HistoryEncoderConfig.dtype: expected one of {list(DTYPES)}, got {self.dtype!r}")
         if not isinstance(self.attn_implementation, str) or not self.attn_implementation:
             raise ValueError(f"HistoryEncoderConfig.attn_implementation: expected a name, got {self.attn_implementation!r}")
+        if self.vision_attention not in VISION_ATTENTION:
+            raise ValueError(f"HistoryEncoderConfig.vision_attention: expected one of {list(VISION_ATTENTION)}, "
+                             f"got {self.vision_attention!r}")
         if self.features == "dinov3" and self.dinov3_path is None and self.image_size % self.dinov3_arch.patch_size:
             raise ValueError(f"HistoryEncoderConfig.image_size: expected a multiple of dinov3_arch.patch_size="
                              f"{self.dinov3_arch.patch_size}, got {self.image_size}")
@@ -157,9 +175,19 @@ class HistoryEncoderConfig:
         return history_tokens(self.allocation)
 
     @property
-    def context_length(self) -> int:
-        """L_c = V * (history_tokens + 2 N) + max_instruction_tokens."""
+    def lm_length(self) -> int:
+        """The LM sequence: ``V * (history_tokens + 2 N) + max_instruction_tokens``."""
         return len(self.cameras) * (self.tokens_per_view + 2 * self.num_frames) + self.max_instruction_tokens
+
+    @property
+    def state_tokens(self) -> int:
+        """Context tokens of the proprioceptive state: 1 when ``state_dim > 0``, else 0."""
+        return int(self.state_dim > 0)
+
+    @property
+    def context_length(self) -> int:
+        """L_c = V * (history_tokens + 2 N) + max_instruction_tokens (+ 1 state token)."""
+        return self.lm_length + self.state_tokens
 
     @classmethod
     def tiny(cls, **overrides) -> "HistoryEncoderConfig":

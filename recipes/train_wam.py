@@ -67,6 +67,8 @@ class ModelConfig:
     variant: str = "joint"               # "joint" | "visual_auxiliary" | "action_only"
     qwen_path: str | None = None         # paper preset: local Qwen3-VL-4B directory
     dinov3_path: str | None = None       # paper preset: local DINOv3 ViT-B/16 directory
+    use_state: bool = True               # proprioceptive state as a context token (the paper: False)
+    state_eps: float = 0.01              # std floor of the state normalizer (some joints barely move)
     history_overrides: dict = field(default_factory=dict)  # extra HistoryEncoderConfig fields
     flow_overrides: dict = field(default_factory=dict)     # extra FlowConfig fields
 
@@ -203,6 +205,8 @@ def make_models(cfg: TrainWAMConfig, codec, device: str):
         hcfg = HistoryEncoderConfig.paper(m.qwen_path, m.dinov3_path, **{**hist_kw, "image_size": 256})
     else:
         raise ValueError(f"model.preset: expected 'tiny' or 'paper', got {m.preset!r}")
+    if m.use_state:
+        hcfg = dataclasses.replace(hcfg, state_dim=14)  # the ViperX pair's joint state
     if m.history_overrides:  # nested dicts (e.g. {"qwen_arch": {"text_layers": 1}}) merge into the preset's
         base = hcfg.to_dict()
         for k, v in m.history_overrides.items():
@@ -256,6 +260,9 @@ def model_batch(batch, cams, action_norm, latent_norms, device):
         td.set(("history", "features", c), batch.get(("history", "observation", "features", c)).float())
         td.set(("target", "latents", c), latent_norms[c].normalize(batch.get(("target", "observation", "latents", c))))
     td.set(("target", "action"), action_norm.normalize(batch.get(("target", "action"))))
+    state = batch.get(("history", "observation", "state"), None)
+    if state is not None:  # the current state, in physical units (the encoder normalizes it)
+        td.set(("observation", "state"), state[:, -1].float())
     td.set("language_instruction", batch.get("language_instruction"))
     return td.to(device)
 
@@ -416,6 +423,9 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
     val_sampler = WindowSampler(source, spec, batch_size=cfg.eval.batch_size, shuffle=False,
                                 episodes=split.val) if split.val else None
     action_norm = Normalizer().fit_from_source(source, "action", split.train)
+    if encoder.config.state_dim:
+        encoder.state_normalizer = Normalizer(eps=cfg.model.state_eps).fit_from_source(
+            source, ("observation", "state"), split.train)
     latent_norms = {c: Normalizer().fit_from_source(source, ("observation", "latents", c), split.train) for c in cams}
     frames_source = DecodedFrameSource(ds, split.val) if split.val else None
     dataset_info = {"root": str(Path(ds.root).resolve()), "episodes": ds.num_episodes,

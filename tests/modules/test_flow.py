@@ -23,7 +23,7 @@ from pact_rl.modules.flow import (
 )
 
 # T=3 transitions, 2 views, K=2 latents of 4 channels, 3-D actions: L = 3 * (1 + 2*2) = 15 positions
-SMALL = dict(horizon=3, num_views=2, latent_tokens=2, latent_dim=4, action_dim=3, context_dim=8, width=32,
+SMALL = dict(horizon=3, num_views=2, latent_tokens=2, latent_group=1, latent_dim=4, action_dim=3, context_dim=8, width=32,
              depth=2, heads=2, time_dim=16)
 CAMS = ("top", "wrist")
 LC = 5  # context length
@@ -77,7 +77,8 @@ def test_presets():
     tiny, paper = FlowConfig.tiny(), FlowConfig.paper()
     assert (tiny.depth, tiny.width, tiny.heads, tiny.horizon, tiny.latent_tokens, tiny.num_views) == \
         (4, 256, 4, 16, 32, 1)
-    assert tiny.sequence_length == 528
+    assert tiny.latent_group == 4 and paper.latent_group == 1
+    assert tiny.sequence_length == 16 * (1 + 32 // 4) and paper.sequence_length == 16 * (1 + 3 * 32)
     assert (paper.depth, paper.width, paper.heads, paper.latent_tokens, paper.horizon, paper.latent_dim) == \
         (16, 1024, 16, 32, 16, 16)
     assert paper.sequence_length == 16 * (1 + 3 * 32)
