@@ -69,7 +69,9 @@ class ModelConfig:
     dinov3_path: str | None = None       # paper preset: local DINOv3 ViT-B/16 directory
     use_state: bool = True               # proprioceptive state as a context token (the paper: False)
     state_eps: float = 0.01              # std floor of the state normalizer (some joints barely move)
-    history_overrides: dict = field(default_factory=dict)  # extra HistoryEncoderConfig fields
+    # extra HistoryEncoderConfig fields; 80 instruction tokens: the byte tokenizer spends one per byte
+    # and the transfer_cube instructions are <= 76 bytes (the preset's 128 covers every task)
+    history_overrides: dict = field(default_factory=lambda: {"max_instruction_tokens": 80})
     flow_overrides: dict = field(default_factory=dict)     # extra FlowConfig fields
 
 
@@ -98,6 +100,7 @@ class TrainSection:
     bf16: bool = False
     seed: int = 0
     ckpt_every: int = 250
+    ckpt_every_min: float = 10.0         # also checkpoint when this many minutes passed since the last
     keep_ckpts: int = 2
     log_every: int = 10
     device: str = "cpu"
@@ -113,6 +116,7 @@ class EvalConfig:
     batch_size: int = 16
     steps: int = 10                      # Euler steps of the sampler
     seed: int = 0
+    train_windows: int = 0               # also score this many training windows (train_action_mse)
 
 
 @dataclass
@@ -284,21 +288,56 @@ def make_logger(cfg: TrainWAMConfig):
 
 
 # ------------------------------------------------------------------------------------- evaluation
+def evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source, cams, action_norm, latent_norms,
+                 cfg: "TrainWAMConfig") -> dict:
+    """``evaluate`` on the held-out windows, plus ``train_action_mse`` on ``eval.train_windows``
+    training windows (a model that learns drives it far below the held-out figure and below 1)."""
+    res = evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm, latent_norms, cfg) \
+        if val_sampler else {}
+    if cfg.eval.train_windows:
+        tr = evaluate(encoder, flow, codec, train_sampler, None, cams, action_norm, latent_norms, cfg,
+                      windows=cfg.eval.train_windows)
+        res.update(train_action_mse=tr["action_mse"], train_windows=tr["windows"])
+    return res
+
+
+def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict) -> dict:
+    """What reproduces a run: the command, the resolved config, the dataset and codec fingerprints,
+    the git commit (and whether the tree had uncommitted changes), torch and host."""
+    import platform
+    import subprocess
+    import sys
+
+    def git(*a):
+        try:
+            return subprocess.run(["git", *a], capture_output=True, text=True, timeout=10,
+                                  cwd=Path(__file__).resolve().parent).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    return {"command": [sys.executable, *(sys.argv if argv is None else [__file__, *argv])],
+            "config": config_to_dict(cfg), "dataset": dataset_info, "commit": git("rev-parse", "HEAD") or None,
+            "dirty": bool(git("status", "--porcelain", "--untracked-files=no")), "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "host": platform.node(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
 @torch.no_grad()
 def evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm, latent_norms,
-             cfg: TrainWAMConfig) -> dict:
+             cfg: TrainWAMConfig, windows: int | None = None) -> dict:
     """Held-out metrics on ``eval.windows`` evenly spaced windows: ``action_mse`` (normalized units,
-    sampled chunk vs recorded actions) and, for joint models, ``psnr@h`` of the decoded forecast
-    at steps h = 4, 8, 12, 16 against the recorded frames."""
+    sampled chunk vs recorded actions; predicting the train mean scores ~1) and, for joint models
+    given ``frames_source``, ``psnr@h`` of the decoded forecast at steps h = 4, 8, 12, 16 against
+    the recorded frames."""
     from pact_rl.metrics import psnr
     from pact_rl.modules.flow import JointFlowSampler
 
     was = encoder.training, flow.training
     encoder.eval(), flow.eval()
     pairs = val_sampler.index.pairs
-    pick = pairs[np.linspace(0, len(pairs) - 1, min(cfg.eval.windows, len(pairs))).round().astype(int)]
+    n_windows = cfg.eval.windows if windows is None else windows
+    pick = pairs[np.linspace(0, len(pairs) - 1, min(n_windows, len(pairs))).round().astype(int)]
     gen = torch.Generator(device=cfg.train.device).manual_seed(cfg.eval.seed)
-    joint = flow.config.variant == "joint"
+    joint = flow.config.variant == "joint" and frames_source is not None
     sampler = JointFlowSampler(flow, cameras=cams if flow.config.has_visual else None, action_normalizer=None,
                                latent_normalizer=None, steps=cfg.eval.steps, generator=gen)
     se, n, ps = 0.0, 0, {h: [] for h in (4, 8, 12, 16)}
@@ -365,12 +404,12 @@ def _distributed() -> tuple[int, int]:
     return (dist.get_rank(), dist.get_world_size()) if world > 1 else (0, 1)
 
 
-def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
+def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     """Train; returns {"step", "train": last logged terms, "eval": last evaluation, "checkpoint",
     "windows_per_s", "codec_fingerprint"}."""
     from tqdm import tqdm
 
-    from pact_rl.data.cache import FeatureCache
+    from pact_rl.data.cache import FeatureCache, dataset_fingerprint
     from pact_rl.data.lerobot import open_dataset
     from pact_rl.data.normalizers import Normalizer
     from pact_rl.data.split import split_episodes
@@ -430,7 +469,8 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
     frames_source = DecodedFrameSource(ds, split.val) if split.val else None
     dataset_info = {"root": str(Path(ds.root).resolve()), "episodes": ds.num_episodes,
                     "train_episodes": len(split.train), "val_episodes": len(split.val),
-                    "codec_fingerprint": fp}
+                    "codec_fingerprint": fp, "fingerprint": dataset_fingerprint(ds), "train_episode_indices": [int(e) for e in split.train],
+                    "val_episode_indices": [int(e) for e in split.val]}
 
     loss_module = FlowMatchingLoss(flow, cameras=cams if flow.config.variant != "action_only" else None,
                                    lambda_action=cfg.loss.lambda_action, lambda_visual=cfg.loss.lambda_visual)
@@ -456,6 +496,10 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
+        record_file = out / "run.json"  # one entry per invocation (the first run, then every --resume)
+        runs = json.loads(record_file.read_text())["runs"] if resume and record_file.exists() else []
+        runs.append({**run_record(cfg, argv, dataset_info), "resumed_from_step": step if resume else None})
+        record_file.write_text(json.dumps({"runs": runs}, indent=2) + "\n")
         logger = make_logger(cfg)
         n_params = sum(p.numel() for p in params)
         print(f"dataset {ds.root}: {len(train_sampler.index)} train windows ({len(split.train)} episodes), "
@@ -466,6 +510,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
     t0 = time.perf_counter()
     deadline = t0 + 60 * cfg.train.time_limit_min if cfg.train.time_limit_min else math.inf
     terms, evals, ckpt, seen = {}, {}, None, 0
+    t_ckpt = t0
     t_log, seen_log = t0, 0
     wam.train()
     bar = tqdm(total=cfg.train.max_steps, initial=step, desc="train wam", unit="step", disable=rank != 0)
@@ -500,12 +545,16 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
                 flag = torch.tensor([float(stop)])
                 dist.all_reduce(flag, op=dist.ReduceOp.MAX)
                 stop = bool(flag.item())
-            if rank == 0 and cfg.train.ckpt_every and step % cfg.train.ckpt_every == 0 and not stop:
+            due = (cfg.train.ckpt_every and step % cfg.train.ckpt_every == 0) or (
+                cfg.train.ckpt_every_min and time.perf_counter() - t_ckpt >= 60 * cfg.train.ckpt_every_min)
+            if rank == 0 and due and not stop:
+                t_ckpt = time.perf_counter()
                 ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched,
                                        step, epoch, batch_pos + 1, dataset_info)
-            if rank == 0 and val_sampler and cfg.eval.every and step % cfg.eval.every == 0 and not stop:
-                evals = evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm,
-                                 latent_norms, cfg)
+            if rank == 0 and (val_sampler or cfg.eval.train_windows) and cfg.eval.every \
+                    and step % cfg.eval.every == 0 and not stop:
+                evals = evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source, cams,
+                                     action_norm, latent_norms, cfg)
                 bar.write(f"step {step}: " + " ".join(f"{k} {v:.4f}" for k, v in evals.items()))
                 for k, v in evals.items():
                     logger.log_scalar(f"eval/{k}", v, step=step)
@@ -522,8 +571,9 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
     if rank == 0:
         ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch,
                                batch_pos + 1, dataset_info)
-        if val_sampler:
-            evals = evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm, latent_norms, cfg)
+        if val_sampler or cfg.eval.train_windows:
+            evals = evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source, cams,
+                                 action_norm, latent_norms, cfg)
             print(f"final step {step}: " + " ".join(f"{k} {v:.4f}" for k, v in evals.items()))
             for k, v in evals.items():
                 logger.log_scalar(f"eval/{k}", v, step=step)
@@ -547,7 +597,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False) -> dict:
 
 def cli(argv=None) -> dict:
     cfg, resume = parse_config(argv)
-    return main(cfg, resume=resume)
+    return main(cfg, resume=resume, argv=argv)
 
 
 if __name__ == "__main__":
