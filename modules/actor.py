@@ -26,6 +26,9 @@ Checkpoints (written by ``recipes/train_wam.py``, read by :func:`load_policy`) a
     flow.safetensors/.json  save_flow
     codec.safetensors/.json save_codec (the decoder of the previews; its fingerprint is recorded)
     normalizers/action.json, normalizers/latents.<cam>.json
+
+Shipped checkpoints (safetensors + JSON, the codec stored once) are ``pact_rl.pretrained`` folders,
+loaded by name with ``pact_rl.pretrained.load``; :func:`policy_proposer` takes either kind, or a name.
 """
 
 from __future__ import annotations
@@ -228,9 +231,18 @@ def load_policy(path: str | os.PathLike, *, steps: int = 10, bf16: bool = False,
                          f"the policy was trained on latents of codec {meta['codec_fingerprint']}")
     encoder = load_history_encoder(root / "history", map_location=map_location)
     flow = load_flow(root / "flow", map_location=map_location)
+    return assemble_policy(meta, encoder, flow, codec, root / "normalizers", steps=steps, bf16=bf16,
+                           generator=generator, map_location=map_location, reuse_context_kv=reuse_context_kv)
+
+
+def assemble_policy(meta: dict, encoder: HistoryEncoder, flow, codec: TiTokVAE | None, normalizers: Path, *,
+                    steps: int = 10, bf16: bool = False, generator: torch.Generator | None = None,
+                    map_location: str | torch.device = "cpu", reuse_context_kv: bool = True) -> PactWAMPolicy:
+    """The sampler and policy over loaded modules and the ``normalizers/`` directory of a checkpoint
+    (shared by :func:`load_policy` and ``pact_rl.pretrained.load``)."""
     cams = tuple(meta["cameras"])
-    action_norm = Normalizer.load(root / "normalizers" / "action.json")
-    latent_norms = {c: Normalizer.load(root / "normalizers" / f"latents.{c}.json") for c in cams}
+    action_norm = Normalizer.load(normalizers / "action.json")
+    latent_norms = {c: Normalizer.load(normalizers / f"latents.{c}.json") for c in cams}
     # visual_auxiliary / action_only models generate actions only at inference
     sampler = JointFlowSampler(flow, cameras=cams if flow.config.has_visual else None, action_normalizer=action_norm,
                                latent_normalizer=latent_norms if flow.config.variant == "joint" else None,
@@ -244,10 +256,16 @@ def policy_proposer(task: str, *, checkpoint: str, cameras=("top",), image_size:
     """Proposer factory of a trained policy for ``pact_rl.collectors.evaluate`` (registered there as
     ``"policy"``; options ``checkpoint``, ``steps``, ``bf16``).
 
+    ``checkpoint`` is a checkpoint directory written by ``recipes/train_wam.py``, a shipped folder, or
+    the name of a shipped checkpoint (``pact_rl.pretrained.list()``); an existing path wins over a name.
     The policy's ``history_transform()`` must run on the env (the evaluation adds it to every worker);
     checks that the evaluated cameras, image size and action mode fit the checkpoint."""
+    from pact_rl import pretrained
+
     gen = torch.Generator().manual_seed(int(seed))
-    policy = load_policy(checkpoint, steps=steps, bf16=bf16, generator=gen)
+    root = pretrained.resolve(checkpoint)
+    load = pretrained.load if pretrained.is_shipped(root) else load_policy
+    policy = load(root, steps=steps, bf16=bf16, generator=gen)
     missing = [c for c in policy.cameras if c not in tuple(cameras)]
     if missing:
         raise ValueError(f"cameras: the policy at {checkpoint} reads cameras {list(policy.cameras)}; the "

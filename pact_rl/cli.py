@@ -12,6 +12,8 @@ Subcommands:
   seeds; writes ``eval_info.json`` (``pact_rl.collectors.evaluate``);
 * ``diagnose-review PROPOSALS_DIR`` — FA/FR of a reviewer on saved, replay-labelled proposals per
   reviewer-input condition (``pact_rl.collectors.diagnostics``).
+* ``pretrained list`` / ``pretrained info NAME`` — the shipped policy checkpoints with their training
+  and evaluation summaries, or one checkpoint's training record as JSON (``pact_rl.pretrained``).
 
 The env benchmark is ``recipes/benchmark_env.py``.
 """
@@ -207,6 +209,65 @@ def reviewer_label(reviewer: dict | None) -> str:
     return f"{reviewer['class']}({config}){flag}"
 
 
+def _evaluation_line(e: dict) -> str:
+    rate, ci = e.get("success_rate"), e.get("wilson_95")
+    parts = [str(e.get(k)) for k in ("task", "protocol") if e.get(k) is not None]
+    if rate is not None:
+        parts.append(f"{e.get('successes', '?')}/{e.get('episodes', '?')} = {rate:.1%}")
+    if ci:
+        parts.append(f"95% Wilson [{ci[0]:.1%}, {ci[1]:.1%}]")
+    return " ".join(parts) or json.dumps(e)
+
+
+def record_summary(record: dict) -> list[str]:
+    """Lines summarizing a shipped checkpoint's training record (``pact_rl.pretrained.info``); parts
+    the record lacks are left out."""
+    ds, model = record.get("dataset") or {}, (record.get("train_config") or {}).get("model") or {}
+    parts = [f"step {record['step']}"] if record.get("step") is not None else []
+    parts += [f"{k} {model[k]}" for k in ("preset", "variant", "allocation") if model.get(k) is not None]
+    if ds.get("episodes") is not None:
+        seeds = ds.get("episode_seeds") or []
+        parts.append(f"{ds['episodes']} episodes ({ds.get('train_episodes', '?')} train / "
+                     f"{ds.get('val_episodes', '?')} val)" + (f", seeds {min(seeds)}..{max(seeds)}" if seeds else ""))
+    commit = record.get("commit")
+    parts.append((f"commit {commit[:12]}" + (" (dirty tree)" if record.get("dirty") else "")) if commit
+                 else "commit unknown")
+    evals = record.get("evaluation")
+    evals = [evals] if isinstance(evals, dict) else (evals or [])
+    return [f"trained: {', '.join(parts)}"] + ([f"eval: {_evaluation_line(e)}" for e in evals]
+                                              or ["eval: none recorded"])
+
+
+def cmd_pretrained_list(args) -> int:
+    from pact_rl import pretrained
+
+    names = pretrained.list(root=args.root)
+    if args.json:
+        print(json.dumps({n: pretrained.info(n, root=args.root) for n in names}, indent=2))
+        return 0
+    if not names:
+        print("no shipped checkpoints (searched " + ", ".join(map(str, pretrained.roots(args.root))) + ")")
+        return 0
+    for n in names:
+        folder = pretrained.path(n, root=args.root)
+        size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+        dtype = pretrained.policy_info(n, root=args.root).get("weights_dtype", "?")
+        print(f"{n}  {dtype}  {size / 1e6:.1f} MB  {folder}")
+        for line in record_summary(pretrained.info(n, root=args.root)):
+            print(f"  {line}")
+    return 0
+
+
+def cmd_pretrained_info(args) -> int:
+    from pact_rl import pretrained
+
+    try:
+        print(json.dumps(pretrained.info(args.name, root=args.root), indent=2))
+    except ValueError as e:
+        raise SystemExit(f"pact-rl pretrained info: error: {e}") from None
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pact-rl", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -246,7 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--proposer", default="scripted", choices=sorted(PROPOSERS),
                    help="a registered proposer (pact_rl.collectors.proposers.register_proposer)")
     p.add_argument("--proposer-option", type=_option, action="append", metavar="KEY=VALUE",
-                   help="extra proposer factory argument (JSON value), repeatable")
+                   help="extra proposer factory argument (JSON value), repeatable; policy: "
+                        "checkpoint=PATH or a shipped name (pact-rl pretrained list)")
     p.add_argument("--noise", type=float, default=0.02, help="scripted: Gaussian noise std")
     p.add_argument("--bad-prob", type=float, default=0.0, help="scripted: bad-proposal probability")
     p.add_argument("--bad-scale", type=float, default=0.3, help="scripted: bad-proposal offset std")
@@ -273,6 +335,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", action="store_true", help="a rerun .rrd per episode")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("pretrained", help="shipped policy checkpoints (load by name: pact_rl.pretrained.load)")
+    psub = p.add_subparsers(dest="pretrained_command", required=True, metavar="COMMAND")
+    root_help = "look names up only here (default: $PACT_RL_PRETRAINED, then the installed package's folder)"
+    q = psub.add_parser("list", help="each shipped checkpoint with its training and evaluation summary")
+    q.add_argument("--root", default=None, help=root_help)
+    q.add_argument("--json", action="store_true", help="print every training record as JSON")
+    q.set_defaults(func=cmd_pretrained_list)
+    q = psub.add_parser("info", help="one checkpoint's training record (record.json)")
+    q.add_argument("name")
+    q.add_argument("--root", default=None, help=root_help)
+    q.set_defaults(func=cmd_pretrained_info)
 
     p = sub.add_parser("tasks", help="list the registered tasks and their options")
     p.set_defaults(func=cmd_tasks)

@@ -1,0 +1,107 @@
+"""Ship a ``recipes/train_wam.py`` checkpoint as a named pretrained policy (``pact_rl.pretrained``).
+
+    python recipes/export_pretrained.py --checkpoint runs/wam/checkpoints/step-00020000 \\
+        --name tiny-transfer-cube --run-json runs/wam/run.json \\
+        --eval-info runs/eval_pr/eval_info.json --eval-info runs/eval_fixed12/eval_info.json \\
+        --check-bf16 --check-task transfer_cube [--bf16]
+
+writes ``pact_rl/pretrained/<name>/`` (``--out-root`` elsewhere): weights as safetensors + JSON
+(``train_state.pt`` is never shipped), at most ``--max-mb`` MB, and ``record.json``: the training
+config, step and dataset of the checkpoint (with the collection seeds of every episode when the
+dataset's ``meta/pact_rl.json`` is readable), the commit and command of the run (``--run-json``)
+and a summary of each evaluation (``--eval-info``). ``--check-bf16`` prints, and records, how far
+bf16-rounded weights move the actions on a fixed noise; whether that is "nothing" is the caller's
+call, made with ``--bf16``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from pact_rl import pretrained
+from pact_rl.pretrained.export import policy_dir
+
+EVAL_FIELDS = ("episodes", "successes", "success_rate", "wilson_95", "mean_approved_horizon",
+               "proposals_per_decision", "technical_faults")
+CONFIG_FIELDS = ("task", "protocol", "variant", "action_mode", "cameras", "image_size", "max_steps", "inputs",
+                 "max_resamples", "proposer_options")
+
+
+def evaluation_summary(eval_info: dict, source: str | None = None) -> dict:
+    """The fields of an ``eval_info.json`` (``pact-rl evaluate``) a training record keeps."""
+    cfg, agg, seeds = eval_info.get("config", {}), eval_info.get("aggregate", {}), eval_info.get("seeds", [])
+    reviewer = eval_info.get("reviewer")
+    return {**{k: cfg.get(k) for k in CONFIG_FIELDS if k in cfg}, **{k: agg.get(k) for k in EVAL_FIELDS},
+            "seeds": [min(seeds), max(seeds)] if seeds else None,
+            "reviewer": None if reviewer is None else reviewer.get("name") or reviewer.get("class"),
+            "privileged": eval_info.get("privileged"), "source": source}
+
+
+def dataset_seeds(dataset: dict | None) -> dict:
+    """``{"env", "episode_seeds"}`` from the dataset's ``meta/pact_rl.json`` (``{}`` if unreadable)."""
+    root = (dataset or {}).get("root")
+    meta = Path(root) / "meta" / "pact_rl.json" if root else None
+    if meta is None or not meta.is_file():
+        return {}
+    sim = json.loads(meta.read_text())
+    return {"env": sim.get("env"), "episode_seeds": [int(e["seed"]) for e in sim.get("episodes", [])]}
+
+
+def build_record(policy_meta: dict, run_json: dict | None, eval_infos: list[tuple[str, dict]]) -> dict:
+    """The training record: the checkpoint's config/step/dataset (+ seeds), the run's commit and
+    command (its last entry: the invocation that wrote the latest checkpoints), the evaluations."""
+    runs = (run_json or {}).get("runs", [])
+    last = runs[-1] if runs else {}
+    dataset = {**(policy_meta.get("dataset") or {}), **dataset_seeds(policy_meta.get("dataset"))}
+    return {"train_config": policy_meta.get("train_config"), "step": policy_meta.get("step"), "dataset": dataset,
+            "commit": last.get("commit"), "dirty": last.get("dirty"), "command": last.get("command"),
+            "torch": last.get("torch"), "runs": len(runs) or None,
+            "evaluation": [evaluation_summary(info, src) for src, info in eval_infos] or None}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="runs/.../checkpoints/step-X (or its policy/ folder)")
+    p.add_argument("--name", default="tiny-transfer-cube", help="the shipped name (default: tiny-transfer-cube)")
+    p.add_argument("--out-root", default=str(pretrained.PACKAGE_DIR),
+                   help=f"registry directory (default: the package's, {pretrained.PACKAGE_DIR})")
+    p.add_argument("--run-json", default=None, help="the run's run.json (commit, command); default: "
+                   "<checkpoint>/../../run.json when present")
+    p.add_argument("--eval-info", action="append", default=[], help="an eval_info.json to summarize (repeatable)")
+    p.add_argument("--bf16", action="store_true", help="store the weight matrices in bf16")
+    p.add_argument("--check-bf16", action="store_true", help="measure fp32 vs bf16 actions first and record it")
+    p.add_argument("--check-task", default=None, help="--check-bf16 inputs from this env's resets "
+                   "(default: random images)")
+    p.add_argument("--check-batch", type=int, default=4, help="--check-bf16 decisions (default 4)")
+    p.add_argument("--max-mb", type=float, default=pretrained.MAX_BYTES / 1e6, help="size limit in MB (1e6 bytes)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing <out-root>/<name>")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> Path:
+    args = parse_args(argv)
+    src = policy_dir(args.checkpoint)
+    meta = json.loads((src / "policy.json").read_text())
+    run_json = Path(args.run_json) if args.run_json else None
+    if run_json is None:  # runs/<run>/checkpoints/step-X/policy -> runs/<run>/run.json
+        guess = [q / "run.json" for q in src.parents[:4] if (q / "run.json").is_file()]
+        run_json = guess[0] if guess else None
+    evals = [(str(Path(f).resolve()), json.loads(Path(f).read_text())) for f in args.eval_info]
+    record = build_record(meta, json.loads(run_json.read_text()) if run_json else None, evals)
+    if args.check_bf16:
+        report = pretrained.check_bf16(src, task=args.check_task, batch_size=args.check_batch)
+        print("fp32 vs bf16 weights:", json.dumps(report))
+        record["bf16_check"] = report
+    out = pretrained.export_pretrained(src, args.name, args.out_root, record=record, bf16=args.bf16,
+                                       max_bytes=int(args.max_mb * 1e6), overwrite=args.overwrite)
+    size = pretrained.check_files(out)
+    print(f"wrote {out} ({size / 1e6:.2f} MB, {'bfloat16' if args.bf16 else 'float32'} weights); "
+          f"run.json: {run_json or 'none'}; evaluations: {len(evals)}")
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

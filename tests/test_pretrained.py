@@ -1,0 +1,224 @@
+"""Shipped checkpoints (pact_rl.pretrained): export from a train_wam checkpoint, load by name with
+identical actions, the fingerprint / file-type / size checks, the CLI and the evaluate proposer."""
+
+import json
+import shutil
+import subprocess
+import tomllib
+from pathlib import Path
+
+import pytest
+import torch
+
+from pact_rl import pretrained
+
+ROOT = Path(__file__).resolve().parents[1]
+NAME = "tiny-test"
+RECORD = {"commit": "0123456789abcdef", "evaluation": [
+    {"task": "transfer_cube", "protocol": "full", "episodes": 4, "successes": 3, "success_rate": 0.75,
+     "wilson_95": [0.3, 0.95]}]}
+
+
+def _normalizer(dim, g):
+    from pact_rl.data.normalizers import Normalizer
+
+    return Normalizer("mean_std").load_state_dict(
+        {"mode": "mean_std", "eps": 1e-6, "mean": torch.randn(dim, generator=g), "std": 0.5 + torch.rand(dim, generator=g)})
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    """A train_wam-style checkpoint step dir (policy/ + a train_state.pt that must never ship), small
+    random modules at 32 px; the flow weights are perturbed so that actions depend on them (its
+    output heads start at zero)."""
+    from pact_rl.modules.actor import save_policy
+    from pact_rl.modules.codec import CodecConfig, TiTokVAE
+    from pact_rl.modules.flow import FlowConfig, FlowTransformer
+    from pact_rl.modules.history import HistoryEncoder, HistoryEncoderConfig
+    from pact_rl.modules.history_features import CodecPatchFeatures
+    from pact_rl.modules.history_qwen import QwenArch
+
+    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    codec = TiTokVAE(CodecConfig.tiny(image_size=32, patch_size=8, width=32, depth=1, heads=2, decoder_width=32,
+                                      decoder_depth=1, decoder_heads=2))
+    arch = QwenArch(vision_depth=1, vision_width=32, vision_heads=2, vision_mlp=64, deepstack_layers=(0,),
+                    text_layers=1, text_width=32, text_heads=2, text_kv_heads=1, text_head_dim=16, text_mlp=64,
+                    mrope_section=(4, 2, 2))
+    hcfg = HistoryEncoderConfig.tiny(allocation="1:1:1", image_size=32, qwen_arch=arch, max_instruction_tokens=16,
+                                     state_dim=14)
+    enc = HistoryEncoder(hcfg, features=CodecPatchFeatures(codec), state_normalizer=_normalizer(14, g))
+    flow = FlowTransformer(FlowConfig.tiny(width=32, depth=1, heads=2, time_dim=32, context_dim=enc.context_dim))
+    with torch.no_grad():
+        for p in flow.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    step = tmp_path_factory.mktemp("run") / "checkpoints" / "step-00000001"
+    save_policy(step / "policy", history_encoder=enc, flow=flow, codec=codec, action_normalizer=_normalizer(14, g),
+                latent_normalizers={"top": _normalizer(16, g)},
+                extra={"step": 1, "dataset": {"episodes": 2, "train_episodes": 2, "val_episodes": 0},
+                       "train_config": {"model": {"preset": "tiny", "variant": "joint"}}})
+    torch.save({"step": 1}, step / "train_state.pt")
+    return step
+
+
+@pytest.fixture(scope="module")
+def shipped(ckpt, tmp_path_factory):
+    """A registry root holding the fp32 export of ``ckpt`` as NAME."""
+    root = tmp_path_factory.mktemp("registry")
+    pretrained.export_pretrained(ckpt, NAME, root, record=RECORD, bf16=False)
+    return root
+
+
+def _original(ckpt):
+    from pact_rl.modules.actor import load_policy
+
+    return load_policy(ckpt / "policy", steps=2)
+
+
+def _copy(shipped, tmp_path) -> Path:
+    shutil.copytree(shipped / NAME, tmp_path / NAME)
+    return tmp_path / NAME
+
+
+def test_list_is_empty_without_checkpoints(tmp_path):
+    assert pretrained.list(root=tmp_path) == [] and pretrained.list(root=tmp_path / "missing") == []
+    (tmp_path / "not-a-checkpoint").mkdir()  # a folder without policy.json is no checkpoint
+    assert pretrained.list(root=tmp_path) == []
+
+
+def test_load_by_name_gives_the_original_actions(ckpt, shipped):
+    from pact_rl.modules.actor import PactWAMPolicy
+
+    assert pretrained.list(root=shipped) == [NAME]
+    policy = pretrained.load(NAME, root=shipped, steps=2)
+    assert isinstance(policy, PactWAMPolicy) and policy.decodes_previews
+    codec = policy.history_encoder.features.codec  # stored once, also the previews' decoder
+    assert policy.module[2].codec is codec
+    diff = pretrained.action_difference(_original(ckpt), policy, seed=3)
+    assert diff["action_max_abs"] == 0.0 and diff["preview_max_abs"] == 0.0
+    from pact_rl.pretrained.export import example_inputs
+
+    other = pretrained.action_difference(policy, policy, seed=3, inputs=example_inputs(policy, seed=4))
+    assert other["action_max_abs"] == 0.0  # same noise -> same actions: the comparison is deterministic
+
+
+def test_export_holds_safetensors_and_json_only_and_the_codec_once(ckpt, shipped):
+    folder = pretrained.path(NAME, root=shipped)
+    files = sorted(str(f.relative_to(folder)) for f in folder.rglob("*") if f.is_file())
+    assert all(f.endswith((".json", ".safetensors")) for f in files), files
+    assert "codec.safetensors" not in files and not any("train_state" in f for f in files)
+    meta = pretrained.policy_info(NAME, root=shipped)
+    src = json.loads((ckpt / "policy" / "policy.json").read_text())
+    assert meta["codec"] == "history" and meta["codec_fingerprint"] == src["codec_fingerprint"]
+    assert meta["flow_fingerprint"] == src["flow_fingerprint"] and meta["weights_dtype"] == "float32"
+    record = pretrained.info(NAME, root=shipped)
+    assert record["commit"] == RECORD["commit"] and record["evaluation"] == RECORD["evaluation"]
+    assert record["step"] == 1 and record["dataset"]["episodes"] == 2 and record["train_config"]["model"]
+    assert record["export"]["weights_dtype"] == "float32"
+
+
+def test_tampered_codec_is_a_fingerprint_error(shipped, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    folder = _copy(shipped, tmp_path)
+    weights = folder / "history" / "model.safetensors"
+    state = load_file(str(weights))
+    key = next(k for k in sorted(state) if k.startswith("features.codec.") and state[k].is_floating_point())
+    state[key] = state[key] + 1e-3
+    save_file(state, str(weights))
+    with pytest.raises(ValueError, match=r"the codec .* has fingerprint \w+, policy.json records codec_fingerprint"):
+        pretrained.load(NAME, root=tmp_path)
+
+
+def test_consistently_replaced_flow_is_a_fingerprint_error(ckpt, shipped, tmp_path):
+    from pact_rl.modules.flow import load_flow, save_flow
+
+    folder = _copy(shipped, tmp_path)
+    flow = load_flow(folder / "flow")
+    with torch.no_grad():
+        next(flow.parameters()).add_(1e-3)
+    save_flow(folder / "flow", flow)  # flow.json agrees with the new weights; policy.json does not
+    with pytest.raises(ValueError, match="flow_fingerprint"):
+        pretrained.load(folder)
+
+
+@pytest.mark.parametrize("intruder", ["train_state.pt", "history/qwen/weights.bin", "flow.py"])
+def test_files_other_than_safetensors_and_json_are_refused(shipped, tmp_path, intruder):
+    folder = _copy(shipped, tmp_path)
+    (folder / intruder).write_bytes(b"\x80\x04K\x01.")  # a pickle of 1
+    with pytest.raises(ValueError, match="only .json and .safetensors"):
+        pretrained.load(NAME, root=tmp_path)
+
+
+def test_remote_code_config_is_refused(shipped, tmp_path):
+    folder = _copy(shipped, tmp_path)
+    cfg_file = folder / "history" / "qwen" / "config.json"
+    cfg = json.loads(cfg_file.read_text())
+    cfg_file.write_text(json.dumps({**cfg, "auto_map": {"AutoConfig": "evil.EvilConfig"}}))
+    with pytest.raises(ValueError, match="remote code"):
+        pretrained.load(NAME, root=tmp_path)
+
+
+def test_unknown_name_lists_the_available_ones(shipped):
+    for call in (pretrained.load, pretrained.info, pretrained.path):
+        with pytest.raises(ValueError, match=rf"unknown pretrained checkpoint 'nope'; available: {NAME}"):
+            call("nope", root=shipped)
+    with pytest.raises(FileNotFoundError, match=rf"shipped: {NAME}"):
+        pretrained.resolve("nope", root=shipped)
+
+
+def test_size_limit_is_enforced(ckpt, tmp_path):
+    with pytest.raises(ValueError, match="exceeds max_bytes"):
+        pretrained.export_pretrained(ckpt, NAME, tmp_path, record={}, max_bytes=100_000)
+    assert list(tmp_path.iterdir()) == []  # nothing left behind, not even the .partial folder
+
+
+def test_bf16_export_loads_the_rounded_weights(ckpt, shipped, tmp_path):
+    from pact_rl.pretrained.export import round_bf16_
+
+    folder = pretrained.export_pretrained(ckpt, NAME, tmp_path, record={}, bf16=True)
+    fp32_bytes = pretrained.check_files(shipped / NAME)
+    assert pretrained.check_files(folder) < 0.7 * fp32_bytes
+    loaded = pretrained.load(NAME, root=tmp_path, steps=2)
+    rounded = _original(ckpt)
+    round_bf16_(rounded)
+    assert pretrained.action_difference(rounded, loaded)["action_max_abs"] == 0.0
+    report = pretrained.check_bf16(ckpt, steps=2)
+    assert 0.0 < report["action_max_abs"] < 1.0 and report["rounded_tensors"] > 0
+
+
+def test_cli_pretrained_list_and_info(shipped, tmp_path, monkeypatch, capsys):
+    from pact_rl.cli import main
+
+    monkeypatch.setenv(pretrained.ENV_VAR, str(shipped))
+    assert main(["pretrained", "list"]) == 0
+    out = capsys.readouterr().out
+    assert NAME in out and "step 1" in out and "commit 0123456789ab" in out
+    assert "transfer_cube full 3/4 = 75.0%" in out
+    assert main(["pretrained", "info", NAME]) == 0
+    assert json.loads(capsys.readouterr().out)["commit"] == RECORD["commit"]
+    assert main(["pretrained", "list", "--root", str(tmp_path)]) == 0
+    assert "no shipped checkpoints" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match=f"available: {NAME}"):
+        main(["pretrained", "info", "nope"])
+
+
+def test_policy_proposer_resolves_a_shipped_name(ckpt, shipped, monkeypatch):
+    from pact_rl.modules.actor import policy_proposer
+
+    monkeypatch.setenv(pretrained.ENV_VAR, str(shipped))
+    policy = policy_proposer("transfer_cube", checkpoint=NAME, cameras=("top",), image_size=32, steps=2)
+    assert policy.metadata["name"] == NAME and policy.metadata["format"] == pretrained.PRETRAINED_FORMAT
+    by_path = policy_proposer("transfer_cube", checkpoint=str(ckpt / "policy"), image_size=32, steps=2)
+    assert by_path.metadata["format"] != pretrained.PRETRAINED_FORMAT  # an existing path is a train_wam checkpoint
+
+
+def test_shipped_files_are_package_data_and_not_ignored():
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "pact_rl.pretrained" in cfg["packages"]
+    patterns = cfg["package-data"]["pact_rl.pretrained"]
+    assert {"*/*.json", "*/*.safetensors", "*/**/*.json", "*/**/*.safetensors"} <= set(patterns)
+    for f in ("tiny-transfer-cube/policy.json", "tiny-transfer-cube/history/model.safetensors",
+              "tiny-transfer-cube/history/qwen/tokenizer.json"):
+        ignored = subprocess.run(["git", "check-ignore", "-q", f"pact_rl/pretrained/{f}"], cwd=ROOT)
+        assert ignored.returncode == 1, f"{f} is git-ignored"
