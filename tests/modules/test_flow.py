@@ -605,3 +605,58 @@ def test_save_load_round_trip(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"expected .*missing.safetensors"):
         load_flow(tmp_path / "missing")
     assert isinstance(flow.precompute_context(hidden, mask), ContextKV)
+
+
+# ------------------------------------------------------------------------------------ latent groups
+
+
+def test_latent_group_shortens_the_sequence_and_keeps_the_interface():
+    cfg = small_config(latent_tokens=4, latent_group=2)
+    assert cfg.visual_slots == 2 and cfg.sequence_length == cfg.horizon * (1 + cfg.num_views * 2)
+    model = randomize(FlowTransformer(cfg)).eval()
+    assert len(model.layout) == cfg.sequence_length and int(model.layout.slot.max()) == 1
+    B = 2
+    ctx = model.precompute_context(*context(B, cfg))
+    a, z = state(B, cfg)
+    va, vv = model(a, z, torch.rand(B), ctx)
+    assert va.shape == a.shape and vv.shape == z.shape  # all K latents in and out
+
+
+def test_latent_group_joins_consecutive_latents():
+    """Latents 2i and 2i+1 share a position: perturbing latent 0 moves the velocities of latents 0 and
+    1 through the same position's head, and swapping latents within a group changes the output."""
+    cfg = small_config(latent_tokens=4, latent_group=2, depth=1)
+    model = randomize(FlowTransformer(cfg)).eval()
+    B = 1
+    ctx = model.precompute_context(*context(B, cfg))
+    a, z = state(B, cfg)
+    s = torch.tensor([0.5])
+    with torch.no_grad():
+        _, vv = model(a, z, s, ctx)
+        z2 = z.clone()
+        z2[..., [0, 1], :] = z[..., [1, 0], :]
+        _, vv2 = model(a, z2, s, ctx)
+    assert (vv2 - vv).abs().max() > 1e-4
+
+
+def test_latent_group_block_causal_mask_through_the_model():
+    cfg = small_config(latent_tokens=4, latent_group=4)
+    model = randomize(FlowTransformer(cfg)).eval()
+    B, T = 2, cfg.horizon
+    ctx = model.precompute_context(*context(B, cfg))
+    a, z = state(B, cfg)
+    s = torch.tensor([0.3, 0.8])
+    with torch.no_grad():
+        va, vv = model(a, z, s, ctx)
+        z2 = z.clone()
+        z2[:, 1] += 1.0
+        va2, vv2 = model(a, z2, s, ctx)
+    assert torch.equal(va2[:, 0], va[:, 0]) and torch.equal(vv2[:, 0], vv[:, 0])
+    assert (vv2[:, 1:] - vv[:, 1:]).abs().max() > 1e-4
+
+
+def test_latent_group_must_divide_latent_tokens():
+    with pytest.raises(ValueError, match="latent_group: expected a divisor of latent_tokens=4"):
+        small_config(latent_tokens=4, latent_group=3)
+    with pytest.raises(ValueError, match="latent_group"):
+        small_config(latent_group=0)

@@ -434,3 +434,83 @@ def test_bfloat16_parameters_give_a_float32_context():
     assert next(enc.qwen.parameters()).dtype == torch.bfloat16
     out = run(enc, image_td(enc, B=1))
     assert out["context", "hidden"].dtype == torch.float32 and torch.isfinite(out["context", "hidden"]).all()
+
+
+# ------------------------------------------------------------------------------- packed vision attention
+
+
+@pytest.mark.parametrize("allocation", ["8:6:2", "1:0:2", "0:0:3"])
+def test_packed_vision_attention_equals_hf_per_image(allocation):
+    """The packed path (one SDPA call per image length) gives HF's per-image result, values and
+    gradients, for allocations with three, two and one image length."""
+    import dataclasses
+
+    packed = HistoryEncoder(config(allocation=allocation))
+    per_image = HistoryEncoder(dataclasses.replace(packed.config, vision_attention="per_image"),
+                               features=packed.features)
+    per_image.load_state_dict(packed.state_dict())
+    assert packed.qwen.visual.config._attn_implementation == "pact_packed_flash_sdpa"
+    assert per_image.qwen.visual.config._attn_implementation == "sdpa"
+    assert packed.qwen.language_model.config._attn_implementation == "sdpa"
+    td = image_td(packed, B=3)
+    out = {}
+    for name, enc in (("packed", packed), ("per_image", per_image)):
+        h = enc(td.clone())["context", "hidden"]
+        h.square().mean().backward()
+        out[name] = (h.detach(), enc.branches.branches["q16"].weight.grad.clone())
+    torch.testing.assert_close(out["packed"][0], out["per_image"][0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["packed"][1], out["per_image"][1], rtol=1e-4, atol=1e-6)
+
+
+def test_packed_attention_keeps_images_apart():
+    """Changing one image of one sample changes no other sample's context."""
+    enc = HistoryEncoder(config(allocation="2:1:1")).eval()
+    td = image_td(enc, B=2)
+    base = run(enc, td)["context", "hidden"]
+    td2 = td.clone()
+    td2["history", "image", "top"][1, 0] = 255 - td2["history", "image", "top"][1, 0]
+    moved = run(enc, td2)["context", "hidden"]
+    assert torch.equal(moved[0], base[0]) and not torch.allclose(moved[1], base[1])
+
+
+def test_bad_vision_attention():
+    with pytest.raises(ValueError, match="vision_attention: expected one of"):
+        config(vision_attention="batched")
+
+
+# ----------------------------------------------------------------------------------- proprioceptive state
+
+
+def test_state_token_is_appended_normalized_and_saved(tmp_path):
+    from pact_rl.data.normalizers import Normalizer
+    from pact_rl.modules.history import load_history_encoder, save_history_encoder
+
+    enc = HistoryEncoder(config(state_dim=3)).eval()
+    assert enc.config.context_length == config().context_length + 1 and enc.config.state_tokens == 1
+    norm = Normalizer()
+    norm.load_state_dict({"mode": "mean_std", "eps": norm.eps, "mean": torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64),
+                          "std": torch.tensor([2.0, 2.0, 2.0], dtype=torch.float64)})
+    enc.state_normalizer = norm
+    td = image_td(enc, B=2)
+    td.set(("observation", "state"), torch.tensor([[1.0, 2.0, 3.0], [3.0, 4.0, 5.0]]))
+    out = run(enc, td)
+    hidden, mask = out["context", "hidden"], out["context", "mask"]
+    assert hidden.shape[1] == enc.config.context_length and mask[:, -1].all()
+    w, b = enc.state_embed.weight, enc.state_embed.bias
+    torch.testing.assert_close(hidden[0, -1], b.detach())  # normalized state 0 -> the bias alone
+    torch.testing.assert_close(hidden[1, -1], (w @ torch.ones(3) + b).detach())  # (x - mean) / std = 1
+    save_history_encoder(tmp_path / "h", enc)
+    again = load_history_encoder(tmp_path / "h").eval()
+    torch.testing.assert_close(run(again, td)["context", "hidden"], hidden)
+
+
+def test_state_input_errors():
+    enc = HistoryEncoder(config(state_dim=3)).eval()
+    td = image_td(enc, B=2)
+    with pytest.raises(ValueError, match=r"\('observation', 'state'\): expected the current state"):
+        run(enc, td)  # missing
+    td.set(("observation", "state"), torch.zeros(2, 4))
+    with pytest.raises(ValueError, match=r"float \[\*B, 3\] = \[2, 3\].*got torch.float32 \[2, 4\]"):
+        run(enc, td)
+    with pytest.raises(ValueError, match="state_dim: expected an int >= 0"):
+        config(state_dim=-1)
