@@ -3,10 +3,9 @@ and flags, JSON fields, TensorDict keys) is importable and usable exactly as the
 
 One test per area; each name below is quoted from an issue text (``issues show N``), by issue.
 Names promised by issues still open and not yet implemented are listed in the closing note of
-issue 11, not here: ``pact_rl.pretrained`` (``load("tiny-transfer-cube")``), ``pact-rl
-train-codec`` / ``train-wam`` / ``train-reviewer`` / ``harvest-proposals`` / ``pretrained list``,
-``pact-rl demo --expert``, ``--reviewer learned``, ``LearnedReviewer``,
-``recipes/benchmark_train.py``, ``recipes/train_reviewer.py``.
+issue 11, not here: ``pact-rl train-codec`` / ``train-wam`` / ``train-reviewer`` /
+``harvest-proposals``, ``pact-rl demo --expert``, ``--reviewer learned``, ``LearnedReviewer``,
+``recipes/train_reviewer.py``.
 """
 
 import importlib
@@ -264,7 +263,25 @@ def test_cli_subcommands_and_flags():
 
 def test_recipes_exist():
     for name in ("benchmark_env", "benchmark_data", "benchmark_codec", "benchmark_policy", "benchmark_smoothing",
-                 "train_codec", "train_wam", "evaluate"):
+                 "benchmark_train", "train_codec", "train_wam", "evaluate", "export_pretrained"):
         assert (ROOT / "recipes" / f"{name}.py").is_file(), name
     for name in ("train_codec", "train_wam", "evaluate"):
         assert (ROOT / "recipes" / f"{name}.json").is_file(), name
+
+
+# --------------------------------------------------------------------------- issue 12: learning to control
+def test_issue12_names():
+    import pact_rl.pretrained as pretrained
+    from pact_rl.modules.flow import FlowConfig
+    from pact_rl.modules.history import HistoryEncoderConfig
+
+    _names(pretrained, ["load", "list", "info", "path"])  # pact_rl.pretrained.load("tiny-transfer-cube")
+    assert isinstance(pretrained.list(), list)
+    # observation.state as an optional context input, off in the paper preset
+    assert HistoryEncoderConfig.tiny(state_dim=14).context_length == HistoryEncoderConfig.tiny().context_length + 1
+    assert HistoryEncoderConfig.paper(qwen_path="q", dinov3_path="d").state_dim == 0
+    assert FlowConfig.paper().latent_group == 1  # the paper preset stays the paper
+    from pact_rl.cli import build_parser
+
+    a = vars(build_parser().parse_args(["pretrained", "list"]))
+    assert a["command"] == "pretrained"
