@@ -1,6 +1,7 @@
 """CI smoke runs of the recipes with tiny overrides."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -43,3 +44,31 @@ def test_benchmark_policy_runs(tmp_path):
     result = _load("benchmark_policy").main(["--repeats", "1", "--json", str(tmp_path / "p.json")])
     assert set(result["ratios_vs_0:0:16"]) == {"8:6:2", "0:16:0", "0:0:16"}
     assert 0 < result["flow_fraction_of_bf16_peak"][1]["fraction_of_peak"] < 1.5
+
+
+def test_report_wam_table(tmp_path):
+    """The closed-loop table joins eval_info.json with the training run's record at that checkpoint."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("report_wam", Path(__file__).resolve().parents[1] / "recipes" / "report_wam.py")
+    report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(report)
+    run = tmp_path / "run"
+    ckpt = run / "checkpoints" / "step-00000020" / "policy"
+    ckpt.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"train": {"batch_size": 4}}))
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "train": {"windows_per_s": 2.0}})
+                                                 for s in (10, 20, 30)) + "\n")
+    ev = tmp_path / "eval"
+    ev.mkdir()
+    episodes = [{"max_stage": s, "success": s == 4} for s in (4, 4, 2, 0)]
+    (ev / "eval_info.json").write_text(json.dumps({
+        "config": {"protocol": "full", "proposer_options": {"checkpoint": str(ckpt)}}, "episodes": episodes,
+        "aggregate": {"episodes": 4, "successes": 2, "success_rate": 0.5, "wilson_95": [0.15, 0.85],
+                      "mean_approved_horizon": 16.0, "latency_s": {"proposal": {"p50": 0.5, "p90": 0.9}}}}))
+    rows = report.main([str(ev), "--label", "tiny", "--out", str(tmp_path / "table")])
+    r = rows[0]
+    assert (r["successes"], r["highest_stage"], r["max_stage_counts"]) == (2, 4, {0: 1, 2: 1, 4: 2})
+    assert (r["step"], r["windows_seen"]) == (20, 80) and abs(r["train_minutes"] - 40 / 60) < 1e-9  # 2 x 10 steps x 4 / 2
+    md = (tmp_path / "table.md").read_text()
+    assert "| tiny | full | 2/4 (50%) | [15, 85] | 0: 1, 2: 1, 4: 2 | 0.50 / 0.90 | 20 | 1 | 80 |" in md

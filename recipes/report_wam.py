@@ -1,0 +1,108 @@
+"""One table of closed-loop results of trained world–action models (issue 12 §3).
+
+Each row is one ``pact-rl evaluate`` output (``eval_info.json``) of a ``recipes/train_wam.py``
+checkpoint, joined with that run's record: success with its 95% Wilson interval, the highest task
+stage reached (episodes per stage), proposal latency p50/p90, mean approved horizon, and the
+training wall time and windows seen up to the checkpoint (from ``<run>/metrics.jsonl``, whose
+``windows_per_s`` entries are summed over the logged intervals). Writes markdown and JSON.
+
+    python recipes/report_wam.py EVAL_DIR [EVAL_DIR ...] [--label NAME ...] --out runs/report_wam
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from pathlib import Path
+
+
+def _checkpoint_of(info: dict) -> str | None:
+    opts = info.get("config", {}).get("proposer_options") or info.get("proposer_options") or {}
+    return opts.get("checkpoint") if isinstance(opts, dict) else None
+
+
+def training_progress(checkpoint: str | None) -> dict:
+    """Step, wall minutes and windows seen at a ``.../checkpoints/step-X/policy`` checkpoint, read from
+    the run's ``metrics.jsonl`` (empty when the checkpoint is not a run directory's)."""
+    if not checkpoint:
+        return {}
+    path = Path(checkpoint)
+    run = next((p.parent for p in path.parents if p.name == "checkpoints"), None)
+    if run is None or not (run / "metrics.jsonl").exists():
+        return {}
+    step_dir = path if path.name.startswith("step-") else path.parent
+    try:
+        step = int(step_dir.name.split("-")[1])
+    except (IndexError, ValueError):
+        return {}
+    cfg = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
+    batch = cfg.get("train", {}).get("batch_size")
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    train = [r for r in rows if "train" in r and r["step"] <= step]
+    seconds, last = 0.0, 0
+    for r in train:  # each logged entry covers the steps since the previous one
+        wps = r["train"].get("windows_per_s")
+        if wps and batch:
+            seconds += (r["step"] - last) * batch / wps
+        last = r["step"]
+    return {"step": step, "train_minutes": seconds / 60 if seconds else None,
+            "windows_seen": step * batch if batch else None}
+
+
+def row_of(eval_dir: Path, label: str | None) -> dict:
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    agg = info["aggregate"]
+    eps = info["episodes"]
+    stages = Counter(int(e.get("max_stage", 0)) for e in eps)
+    lat = agg.get("latency_s", {}).get("proposal", {})
+    ckpt = _checkpoint_of(info)
+    return {"label": label or eval_dir.name, "eval_dir": str(eval_dir), "protocol": info.get("config", {}).get("protocol"),
+            "episodes": agg["episodes"], "successes": agg["successes"], "success_rate": agg["success_rate"],
+            "wilson_95": agg["wilson_95"], "max_stage_counts": dict(sorted(stages.items())),
+            "highest_stage": max(stages) if stages else None,
+            "mean_approved_horizon": agg.get("mean_approved_horizon"),
+            "proposal_latency_p50_s": lat.get("p50"), "proposal_latency_p90_s": lat.get("p90"),
+            "checkpoint": ckpt, **training_progress(ckpt)}
+
+
+def markdown(rows: list[dict]) -> str:
+    head = ("| run | protocol | success | 95% Wilson | stages reached (stage: episodes) | proposal p50 / p90 s "
+            "| train step | train wall min | windows seen |\n|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for r in rows:
+        lo, hi = r["wilson_95"]
+        stages = ", ".join(f"{k}: {v}" for k, v in r["max_stage_counts"].items())
+        p50, p90 = r["proposal_latency_p50_s"], r["proposal_latency_p90_s"]
+        lat = f"{p50:.2f} / {p90:.2f}" if p50 is not None else "-"
+        tm = f"{r['train_minutes']:.0f}" if r.get("train_minutes") else "-"
+        lines.append(f"| {r['label']} | {r['protocol']} | {r['successes']}/{r['episodes']} "
+                     f"({100 * r['success_rate']:.0f}%) | [{100 * lo:.0f}, {100 * hi:.0f}] | {stages} | {lat} | "
+                     f"{r.get('step', '-')} | {tm} | {r.get('windows_seen') or '-'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("eval_dirs", nargs="+", help="directories holding eval_info.json (pact-rl evaluate --out)")
+    p.add_argument("--label", action="append", default=[], help="row labels, in the order of the directories")
+    p.add_argument("--out", help="write <out>.md and <out>.json")
+    a = p.parse_args(argv)
+    if a.label and len(a.label) != len(a.eval_dirs):
+        p.error(f"--label: expected {len(a.eval_dirs)} labels (one per directory), got {len(a.label)}")
+    for d in a.eval_dirs:
+        if not (Path(d) / "eval_info.json").is_file():
+            p.error(f"eval_dirs: {d} has no eval_info.json (write one with pact-rl evaluate --out {d})")
+    rows = [row_of(Path(d), a.label[i] if a.label else None) for i, d in enumerate(a.eval_dirs)]
+    text = markdown(rows)
+    print(text, end="")
+    if a.out:
+        out = Path(a.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".md").write_text(text)
+        out.with_suffix(".json").write_text(json.dumps(rows, indent=2) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
