@@ -222,3 +222,31 @@ def test_shipped_files_are_package_data_and_not_ignored():
               "tiny-transfer-cube/history/qwen/tokenizer.json"):
         ignored = subprocess.run(["git", "check-ignore", "-q", f"pact_rl/pretrained/{f}"], cwd=ROOT)
         assert ignored.returncode == 1, f"{f} is git-ignored"
+
+
+def test_shipped_tiny_transfer_cube_loads_and_acts():
+    """The checkpoint in the package loads by name (fingerprints checked), fits the size limit, and
+    turns a transfer_cube reset into a chunk of physical joint targets inside the demos' range."""
+    from tensordict import TensorDict
+    from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
+
+    from pact_rl.envs import make_env
+
+    assert "tiny-transfer-cube" in pretrained.list()
+    folder = pretrained.path("tiny-transfer-cube")
+    assert sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) <= pretrained.MAX_BYTES
+    assert not [f for f in folder.rglob("*") if f.is_file() and f.suffix not in (".json", ".safetensors")]
+    policy = pretrained.load("tiny-transfer-cube", generator=torch.Generator().manual_seed(0), steps=2)
+    env = TransformedEnv(SerialEnv(1, lambda: make_env("transfer_cube", cameras=("top",), image_size=96, seed=0)),
+                         Compose(InitTracker(), policy.history_transform()))
+    td = env.reset()
+    chunk = policy(td)["vla_action", "chunk"]
+    assert chunk.shape == (1, 16, 14) and torch.isfinite(chunk).all()
+    from pact_rl.data.normalizers import Normalizer
+
+    norm = Normalizer.load(folder / "normalizers" / "action.json")
+    # physical units, in the demos' distribution: the normalized chunk is O(1), the raw one is not
+    # (the waist joints' std is ~1e-5 rad, so a normalized-unit chunk would be ~1e5 std away)
+    assert norm.normalize(chunk).abs().max() < 50
+    env.close()
+    assert isinstance(td, TensorDict)
