@@ -1,5 +1,7 @@
 """World–action model recipe: a CI-sized training run on a recorded dataset (checkpoints with the
-codec hash, resume), the composed actor from its checkpoint inside TorchRL envs, and 2-process DDP."""
+codec hash, resume, exact resume, the per-invocation run record), a small run that must learn, policy
+checkpoints (save/load, physical units, codec fingerprint), the composed actor from its checkpoint
+inside TorchRL envs, and 2-process DDP."""
 
 import functools
 import importlib.util
@@ -9,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -91,6 +94,119 @@ def test_train_resume_and_checkpoint_records_codec_hash(train_wam, setup, tmp_pa
     assert res["step"] == 3
 
 
+def _assert_identical(a, b, where=""):
+    """Nested dicts / lists of tensors and plain values, equal exactly (``torch.equal`` for tensors)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b), where
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), f"{where}: keys {sorted(a)} != {sorted(b)}"
+        for k in a:
+            _assert_identical(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_identical(x, y, f"{where}[{i}]")
+    else:
+        assert type(a) is type(b) and (a == b or (a != a and b != b)), f"{where}: {a!r} != {b!r}"
+
+
+def test_resume_is_exact(train_wam, setup, tmp_path):
+    """4 steps straight == the step-2 checkpoint of that run resumed to 4 in a fresh --out: every
+    weight, the optimizer moments, the LR schedule, the RNGs and the data position are identical.
+    A batch of 64 of the 201 training windows makes an epoch 3 batches, so the resumed run also
+    crosses an epoch boundary (step 4 is the first batch of epoch 1)."""
+    import shutil
+
+    from pact_rl.modules.flow import load_flow
+    from pact_rl.modules.history import load_history_encoder
+
+    common = ("--max-steps", "4", "--set", "train.batch_size=64", "--set", "train.ckpt_every_min=0")
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    train_wam.cli(_args(setup, straight, *common))
+    shutil.copytree(straight / "checkpoints" / "step-00000002", resumed / "checkpoints" / "step-00000002")
+    res = train_wam.cli(_args(setup, resumed, *common, "--resume"))
+    assert res["step"] == 4
+    logged = [json.loads(line)["step"] for line in (resumed / "metrics.jsonl").read_text().splitlines()
+              if "train" in json.loads(line)]
+    assert logged == [3, 4]  # it trained steps 3 and 4 only
+    a, b = (d / "checkpoints" / "step-00000004" for d in (straight, resumed))
+    _assert_identical(load_history_encoder(a / "policy" / "history").state_dict(),
+                      load_history_encoder(b / "policy" / "history").state_dict(), "history")
+    _assert_identical(load_flow(a / "policy" / "flow").state_dict(), load_flow(b / "policy" / "flow").state_dict(),
+                      "flow")
+    sa, sb = (torch.load(d / "train_state.pt", weights_only=False) for d in (a, b))
+    assert (sa["step"], sa["epoch"], sa["batch_pos"]) == (sb["step"], sb["epoch"], sb["batch_pos"]) == (4, 1, 1)
+    assert sa["optimizer"]["state"], "no optimizer moments saved"
+    for key in ("optimizer", "scheduler", "torch_rng", "numpy_rng"):
+        _assert_identical(sa[key], sb[key], key)
+    lrs = [g["lr"] for g in sb["optimizer"]["param_groups"]]
+    assert lrs == sb["scheduler"]["_last_lr"] and lrs[0] > 0
+
+
+def test_run_record_per_invocation(train_wam, setup, tmp_path):
+    """run.json: one entry per invocation (the first run, then each --resume, with the step it
+    resumed from), each with the command, the commit, and the dataset and codec fingerprints."""
+    from pact_rl.data.cache import dataset_fingerprint
+    from pact_rl.data.lerobot import open_dataset
+    from pact_rl.modules.codec import codec_fingerprint, load_codec
+
+    out = tmp_path / "run"
+    train_wam.cli(_args(setup, out, "--max-steps", "1"))
+    first = json.loads((out / "run.json").read_text())["runs"]
+    train_wam.cli(_args(setup, out, "--max-steps", "2", "--resume"))
+    runs = json.loads((out / "run.json").read_text())["runs"]
+    assert runs[:1] == first and len(runs) == 2
+    assert [r["resumed_from_step"] for r in runs] == [None, 1]
+    assert ["--resume" in r["command"] for r in runs] == [False, True]
+    assert [r["config"]["train"]["max_steps"] for r in runs] == [1, 2]
+    fp, codec_fp = dataset_fingerprint(open_dataset(setup / "ds")), codec_fingerprint(load_codec(setup / "codec"))
+    for r in runs:
+        assert "commit" in r and "dirty" in r
+        assert r["dataset"]["fingerprint"] == fp and r["dataset"]["codec_fingerprint"] == codec_fp
+        assert r["dataset"]["train_episode_indices"] and r["dataset"]["val_episode_indices"]
+
+
+# the learning run: TINY with a 3-frame, 12-token history (3 frames at 4 tokens) and the instruction cut
+# to 1 token. With TINY's 1:1:1 history and the whole instruction (~76 byte tokens, the same in every
+# window) the ~180 context tokens drown the state and image tokens in the flow's cross-attention: after
+# 600 such steps the model still ignored its context (train_action_mse 0.95-0.99) for seeds 1-3; with
+# this context every one of seeds 0-7 learned (0.15-0.36 at 400 steps, the slowest 0.11-0.15 at 600).
+LEARN = ["--max-steps", "600", "--set", "model.allocation=3:0:0", "--set", "model.history_overrides.max_instruction_tokens=1",
+         "--set", "train.batch_size=8", "--set", "optim.lr=1e-3", "--set", "optim.warmup_steps=10",
+         "--set", "train.log_every=100", "--set", "train.ckpt_every=0",
+         "--set", "eval.train_windows=32", "--set", "eval.steps=10", "--set", "eval.every=0"]
+
+
+def _mean_prediction_mse(policy_dir: Path, windows: int) -> float:
+    """The normalized action MSE of predicting the train mean (0 in normalized units) on the training
+    windows that ``train_action_mse`` scores (``windows`` evenly spaced over the train episodes)."""
+    from pact_rl.data.lerobot import open_dataset
+    from pact_rl.data.normalizers import Normalizer
+
+    meta = json.loads((policy_dir / "policy.json").read_text())
+    norm = Normalizer.load(policy_dir / "normalizers" / "action.json")
+    ds, horizon = open_dataset(meta["dataset"]["root"]), meta["horizon"]
+    chunks = []
+    for e in sorted(meta["dataset"]["train_episode_indices"]):
+        actions = ds.episode(e, decode_video=False).get("action")
+        chunks += [actions[t:t + horizon] for t in range(len(actions) - horizon)]
+    pick = np.linspace(0, len(chunks) - 1, min(windows, len(chunks))).round().astype(int)
+    return float(norm.normalize(torch.stack([chunks[i] for i in pick]).double()).pow(2).mean())
+
+
+def test_model_learns_training_windows(train_wam, setup, tmp_path):
+    """600 steps of batch 8 on the one training episode drive ``train_action_mse`` (chunks sampled
+    with 10 Euler steps vs the recorded actions, normalized) below half of what predicting the mean
+    scores on the same windows (0.79; a model that ignores its context samples the marginal: ~1.3).
+    Measured 0.11; with the targets shuffled across each training batch, or lr 0, it fails."""
+    res = train_wam.cli(_args(setup, tmp_path / "learn", *LEARN))
+    baseline = _mean_prediction_mse(Path(res["checkpoint"]) / "policy", 32)
+    assert 0.5 < baseline < 1.0 and res["eval"]["train_windows"] == 32
+    assert res["eval"]["train_action_mse"] < 0.5 * baseline, (res["eval"], baseline)
+
+
 def test_action_only_variant_trains(train_wam, setup, tmp_path):
     res = train_wam.cli(_args(setup, tmp_path / "ao", "--max-steps", "1", "--set", "model.variant=action_only"))
     assert res["step"] == 1 and "psnr@4" not in res["eval"]
@@ -115,6 +231,99 @@ def test_policy_from_checkpoint_in_parallel_env(train_wam, setup, tmp_path):
         env.close()
     assert td["action"].shape == (2, 18, 14) and torch.isfinite(td["action"]).all()
     assert td["history", "image", "top"].shape == (2, 18, 3, 3, 32, 32)
+
+
+@pytest.fixture(scope="module")
+def trained(train_wam, setup, tmp_path_factory):
+    """The policy directory of a 1-step run (its flow still close to its zero-initialized output)."""
+    res = train_wam.cli(_args(setup, tmp_path_factory.mktemp("trained") / "run", "--max-steps", "1"))
+    return Path(res["checkpoint"]) / "policy"
+
+
+def _observations(policy, batch: int):
+    """``batch`` copies of the first observation of transfer_cube, through the policy's history transform."""
+    from torchrl.envs import TransformedEnv
+
+    from pact_rl.envs import make_env
+
+    env = TransformedEnv(make_env("transfer_cube", cameras=("top",), image_size=32, seed=0), policy.history_transform())
+    try:
+        td = env.reset()
+    finally:
+        env.close()
+    return td.expand(batch).clone()
+
+
+def test_policy_save_load_gives_identical_actions(trained, tmp_path):
+    """A policy saved with save_policy and loaded back acts exactly as before for the same noise. Its
+    weights are first randomized, so the actions depend on every weight and not only on the noise."""
+    from pact_rl.modules.actor import load_policy, save_policy
+    from pact_rl.modules.codec import load_codec
+
+    def act(policy, obs):
+        out = policy(obs.clone())
+        return out.get(("vla_action", "chunk")), out.get(("forecast", "image", "top"))
+
+    policy = load_policy(trained, steps=2, generator=torch.Generator().manual_seed(0))
+    obs = _observations(policy, 2)
+    before, _ = act(policy, obs)
+    torch.manual_seed(1)
+    with torch.no_grad():  # the trained parts (the codec stays: its fingerprint is the flow's contract)
+        for p in [*policy.history_encoder.parameters(), *policy.sampler.flow.parameters()]:
+            p.add_(0.5 * torch.randn_like(p))
+    policy.sampler.generator.manual_seed(0)
+    chunk, preview = act(policy, obs)
+    assert not torch.allclose(chunk, before), "the randomized weights should change the actions"
+    sampler = policy.sampler
+    save_policy(tmp_path / "copy", history_encoder=policy.history_encoder, flow=sampler.flow,
+                codec=load_codec(trained / "codec"), action_normalizer=sampler.action_normalizer,
+                latent_normalizers=sampler.latent_normalizers)
+    again = load_policy(tmp_path / "copy", steps=2, generator=torch.Generator().manual_seed(0))
+    chunk2, preview2 = act(again, obs)
+    assert torch.equal(chunk, chunk2) and torch.equal(preview, preview2)
+
+
+def test_policy_actions_are_in_physical_units(trained):
+    """The action normalizer holds the train episodes' action mean/std, and the sampled chunks come out
+    in those units: standardized with those statistics they look like the (almost untrained) flow's
+    N(0, 1) noise, where a chunk left in normalized units would sit many std away on some joints."""
+    from pact_rl.data.lerobot import open_dataset
+    from pact_rl.modules.actor import load_policy
+
+    policy = load_policy(trained, steps=2, generator=torch.Generator().manual_seed(0))
+    meta = policy.metadata["dataset"]
+    ds = open_dataset(meta["root"])
+    actions = torch.cat([ds.episode(e, decode_video=False).get("action") for e in meta["train_episode_indices"]])
+    stats = policy.sampler.action_normalizer.stats
+    mean, std = stats["mean"].float(), stats["std"].float()
+    assert torch.allclose(mean, actions.double().mean(0).float(), atol=1e-5)
+    assert torch.allclose(std, actions.double().std(0, unbiased=False).float(), rtol=1e-3, atol=1e-7)
+    assert ((mean.abs() / std) > 3).any(), "the check needs joints whose mean is far from 0 in std units"
+
+    chunk = policy(_observations(policy, 32)).get(("vla_action", "chunk"))  # [32, T, 14]
+    assert chunk.shape == (32, policy.horizon, 14)
+    z = ((chunk - mean) / std).flatten(0, 1)  # [32 T, 14]
+    assert (z.mean(0).abs() < 0.3).all(), z.mean(0)
+    assert ((z.std(0) > 0.7) & (z.std(0) < 1.4)).all(), z.std(0)
+
+
+def test_load_policy_refuses_another_codec(trained, tmp_path):
+    """A checkpoint whose codec is not the one the flow was trained on (other weights, other
+    fingerprint) is refused, naming the fingerprints."""
+    import shutil
+
+    from pact_rl.modules.actor import load_policy
+    from pact_rl.modules.codec import codec_fingerprint, load_codec, save_codec
+
+    copy = tmp_path / "policy"
+    shutil.copytree(trained, copy)
+    codec = load_codec(copy / "codec")
+    trained_fp = codec_fingerprint(codec)
+    with torch.no_grad():
+        next(codec.parameters()).add_(1e-3)
+    save_codec(copy / "codec", codec)
+    with pytest.raises(ValueError, match=rf"fingerprint {codec_fingerprint(codec)}.*codec {trained_fp}"):
+        load_policy(copy)
 
 
 def _worker(num_frames):

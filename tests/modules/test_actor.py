@@ -1,0 +1,136 @@
+"""The actor's history buffer (``history_transform``: TorchRL ``CatFrames(padding="same")``) holds
+what a training window holds (``WindowSampler``): frames oldest -> newest with index -1 the current
+one, the first frame repeated at reset, and in a batched env a sub-env that resets restarts from its
+own first frame while the others continue. Each episode the env plays is replayed through the
+sampler as a ``FrameSource`` and the two are compared frame by frame."""
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
+
+from pact_rl.data.windows import WindowSampler, WindowSpec
+from pact_rl.modules.actor import history_transform
+
+CAM = "top"
+IMAGE = ("observation", "image", CAM)
+HISTORY = ("history", "image", CAM)
+
+
+class CountingEnv(EnvBase):
+    """An env whose image is a known function of (env id, episode, step): channels 0/1/2 hold
+    10 + env id, episode, step, so every frame it emits is distinct and none is all zeros (a
+    zero-padded buffer cannot pass for a repeated first frame). Episodes end after ``length`` steps."""
+
+    def __init__(self, env_id: int, length: int):
+        super().__init__(batch_size=[])
+        self.env_id, self.length, self.episode, self.t = env_id, length, -1, 0
+        self.observation_spec = Composite(observation=Composite(image=Composite(
+            {CAM: Bounded(0, 255, (3, 2, 2), dtype=torch.uint8)})))
+        self.action_spec = Bounded(-1.0, 1.0, (1,))
+        self.reward_spec = Unbounded((1,))
+        self.done_spec = Composite(done=Categorical(2, (1,), dtype=torch.bool),
+                                   terminated=Categorical(2, (1,), dtype=torch.bool),
+                                   truncated=Categorical(2, (1,), dtype=torch.bool))
+
+    def _image(self) -> torch.Tensor:
+        img = torch.empty(3, 2, 2, dtype=torch.uint8)
+        img[0], img[1], img[2] = 10 + self.env_id, self.episode, self.t
+        return img
+
+    def _reset(self, tensordict=None, **kwargs):
+        self.episode, self.t = self.episode + 1, 0
+        false = torch.zeros(1, dtype=torch.bool)
+        return TensorDict({IMAGE: self._image(), "done": false, "terminated": false, "truncated": false.clone()})
+
+    def _step(self, tensordict):
+        self.t += 1
+        done = torch.tensor([self.t >= self.length])
+        return TensorDict({IMAGE: self._image(), "reward": torch.zeros(1), "done": done,
+                           "terminated": torch.zeros(1, dtype=torch.bool), "truncated": done.clone()})
+
+    def _set_seed(self, seed):
+        return seed
+
+
+class PlayedEpisodes:
+    """A ``FrameSource`` of the episodes in a rollout ``[E, steps]`` (one per sub-env segment between
+    resets; each ends with the observation after its last step, so every step the env played is the
+    current frame of one window), remembering at which rollout step each frame was current."""
+
+    def __init__(self, rollout):
+        self.frames, self.where, self.lengths = {}, {}, {}
+        done = rollout.get(("next", "done")).squeeze(-1)  # [E, steps]
+        for env in range(rollout.shape[0]):
+            start = 0
+            for t in range(rollout.shape[1]):
+                if done[env, t] or t == rollout.shape[1] - 1:  # the frame after a done is the next reset
+                    e = len(self.lengths)
+                    self.frames[e] = torch.cat([rollout[env, start:t + 1].get(IMAGE),
+                                                rollout[env, t].get(("next", *IMAGE))[None]])
+                    self.where[e] = [(env, s) for s in range(start, t + 1)]
+                    self.lengths[e] = t + 2 - start
+                    start = t + 1
+
+    def gather(self, episode, frames):
+        frames = torch.as_tensor(frames)
+        return TensorDict({IMAGE: self.frames[episode][frames],
+                           "action": torch.zeros(len(frames), 1)}, batch_size=[len(frames)])
+
+
+def assert_buffer_is_window_history(rollout, num_frames):
+    """For every (episode, t) with a window, the env's buffer at that step == the sampler's history."""
+    source = PlayedEpisodes(rollout)
+    sampler = WindowSampler(source, WindowSpec(history=num_frames, stride=1, horizon=1), batch_size=1,
+                            shuffle=False)
+    pairs = sampler.index.pairs
+    batch = sampler.make_batch(pairs)
+    assert len(pairs) == rollout.numel()  # one window per step played
+    for i, (e, t) in enumerate(pairs.tolist()):
+        env, step = source.where[e][t]
+        buffer = rollout[env, step].get(HISTORY)  # [N, 3, H, W]
+        window = batch[i].get(("history", *IMAGE))
+        assert torch.equal(buffer[-1], rollout[env, step].get(IMAGE)), "index -1 must be the current frame"
+        assert torch.equal(buffer, window), (  # (10 + env, episode, step) of each frame, oldest first
+            f"sub-env {env}, step {step} (episode frame {t}): buffer frames "
+            f"{buffer[:, :, 0, 0].tolist()} != window frames {window[:, :, 0, 0].tolist()}")
+    return source
+
+
+def test_history_buffer_equals_training_windows_across_partial_resets():
+    """Sub-env 0 ends every 3 steps, sub-env 1 every 7: at the steps where 0 resets, 1 continues."""
+    n = 4
+    env = TransformedEnv(SerialEnv(2, [functools.partial(CountingEnv, 0, 3), functools.partial(CountingEnv, 1, 7)]),
+                         history_transform((CAM,), n))
+    try:
+        td = env.rollout(12, break_when_any_done=False)
+    finally:
+        env.close()
+    done = td.get(("next", "done")).squeeze(-1)
+    assert (done[0] & ~done[1]).any(), "the rollout must reset one sub-env while the other continues"
+    assert td.get(HISTORY).shape == (2, 12, n, 3, 2, 2)
+    source = assert_buffer_is_window_history(td, n)
+    assert len(source.lengths) >= 5  # four episodes of sub-env 0 and two of sub-env 1
+    # known answers: at reset the buffer repeats the first frame; sub-env 0's second episode starts at
+    # step 3 while sub-env 1 is at its step 3 with a full history of frames 0..3
+    steps = td.get(HISTORY)[..., 2, 0, 0]  # [2, 12, N], the step channel of every buffered frame
+    ep = td.get(HISTORY)[..., 1, 0, 0]
+    assert steps[0, 0].tolist() == [0, 0, 0, 0] and steps[0, 2].tolist() == [0, 0, 1, 2]
+    assert steps[0, 3].tolist() == [0, 0, 0, 0] and ep[0, 3].tolist() == [1, 1, 1, 1]
+    assert steps[1, 3].tolist() == [0, 1, 2, 3] and ep[1, 3].tolist() == [0, 0, 0, 0]
+    assert steps[1, 8].tolist() == [0, 0, 0, 1] and ep[1, 8].tolist() == [1, 1, 1, 1]
+
+
+@pytest.mark.parametrize("num_frames", [1, 5])
+def test_history_buffer_pads_with_the_first_frame(num_frames):
+    """Before the episode has N frames, the missing ones are copies of frame 0 (WindowSpec's pad rule)."""
+    env = TransformedEnv(CountingEnv(0, 100), history_transform((CAM,), num_frames))
+    td = env.rollout(3)
+    frames, pad = WindowSpec(history=num_frames).history_frames(np.arange(3))  # [3, N], clipped at 0
+    assert td.get(HISTORY)[:, :, 2, 0, 0].tolist() == frames.tolist()  # the step of each buffered frame
+    assert torch.equal(td.get(HISTORY), td.get(IMAGE)[torch.from_numpy(frames)])  # the frames themselves
+    assert pad.any() == (num_frames > 1)
