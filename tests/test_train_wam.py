@@ -173,8 +173,8 @@ def test_run_record_per_invocation(train_wam, setup, tmp_path):
 # window) the ~180 context tokens drown the state and image tokens in the flow's cross-attention: after
 # 600 such steps the model still ignored its context (train_action_mse 0.95-0.99) for seeds 1-3; with
 # this context every one of seeds 0-7 learned (0.15-0.36 at 400 steps, the slowest 0.11-0.15 at 600).
-LEARN = ["--max-steps", "600", "--set", "model.allocation=3:0:0", "--set", "model.history_overrides.max_instruction_tokens=1",
-         "--set", "train.batch_size=8", "--set", "optim.lr=1e-3", "--set", "optim.warmup_steps=10",
+LEARN = ["--max-steps", "600", "--set", "model.allocation=3:0:0",
+         "--set", "model.history_overrides.max_instruction_tokens=1", "--set", "train.batch_size=8", "--set", "optim.lr=1e-3", "--set", "optim.warmup_steps=10",
          "--set", "train.log_every=100", "--set", "train.ckpt_every=0",
          "--set", "eval.train_windows=32", "--set", "eval.steps=10", "--set", "eval.every=0"]
 
