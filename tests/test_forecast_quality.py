@@ -19,12 +19,7 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 TASK, CAM, SIZE = "transfer_cube", "top", 32
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+from tests.recipe_loader import load_recipe as _load  # noqa: E402
 
 
 @pytest.fixture(scope="module")

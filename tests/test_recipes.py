@@ -48,11 +48,9 @@ def test_benchmark_policy_runs(tmp_path):
 
 def test_report_wam_table(tmp_path):
     """The closed-loop table joins eval_info.json with the training run's record at that checkpoint."""
-    import importlib.util
+    from tests.recipe_loader import load_recipe
 
-    spec = importlib.util.spec_from_file_location("report_wam", Path(__file__).resolve().parents[1] / "recipes" / "report_wam.py")
-    report = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(report)
+    report = load_recipe("report_wam")
     run = tmp_path / "run"
     ckpt = run / "checkpoints" / "step-00000020" / "policy"
     ckpt.mkdir(parents=True)

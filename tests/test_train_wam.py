@@ -29,12 +29,7 @@ TINY = ["--set", "model.allocation=1:1:1",
         "--set", "optim.warmup_steps=1", "--set", "train.num_threads=1"]
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+from tests.recipe_loader import load_recipe as _load  # noqa: E402
 
 
 @pytest.fixture(scope="module")
