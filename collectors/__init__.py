@@ -12,7 +12,9 @@ Where things live (``pact_rl.collectors.<file>``):
 * ``proposers``   — ``ScriptedNoisyProposer`` and the proposer registry (``"scripted"``, ``"policy"``);
 * ``smoothing``   — ``KalmanActionSmoother`` (filterpy) and the boundary-jerk metric;
 * ``evaluate``    — ``evaluate`` / ``EvalConfig``: matched-seed evaluation writing ``eval_info.json``;
-* ``diagnostics`` — saved proposals and the FA/FR review diagnostics.
+* ``diagnostics`` — saved proposals and the FA/FR review diagnostics;
+* ``harvest``     — ``harvest_proposals``: a policy's own proposals from w/o-PR episodes, with decoded
+  previews and replay labels (the diagnostic set and the learned reviewer's training data).
 
 The reviewers themselves (``VLMReviewer``, ``ReplayReviewer``) are TensorDict-side modules in
 ``pact_rl.modules.reviewers``. Names are imported lazily on first use; ``pact_rl.collectors.evaluate``
@@ -35,5 +37,6 @@ _EXPORTS = {
     "smoothing": ("KalmanActionSmoother", "boundary_jerk"),
     "evaluate": ("evaluate", "EvalConfig"),
     "diagnostics": ("diagnose_review", "save_proposal", "load_proposals", "make_expert_proposals"),
+    "harvest": ("harvest_proposals", "HarvestingProposer"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -9,7 +9,10 @@ Saved-proposal format (one directory, one file per proposal, ``proposal_<name>.n
   "reason"}, ...}``, the replay label of each prefix h ∈ P;
 * ``current__<cam>``: uint8 ``[3, H, W]``; ``previews__<cam>``: uint8 ``[16, 3, H, W]`` (frame
   h − 1 is checkpoint h);
-* ``sim_state``: float64 ``[n]``; ``actions``: float64 ``[16, d_a]`` (the proposed chunk).
+* ``sim_state``: float64 ``[n]``; ``actions``: float64 ``[16, d_a]`` (the proposed chunk);
+* optionally in ``meta``: ``source``, a JSON object saying where the proposal came from (written by
+  :func:`pact_rl.collectors.harvest.harvest_proposals`: proposer, checkpoint, env seed, decision,
+  whether the previews are ``"decoded"`` forecasts or ``"simulator"`` renders, the episode's outcome).
 
 A prefix is *qualified* when its label is A and *failed* when it is R or U (an unknown label is not
 vouched for, so it is not qualified: every prefix is one or the other, as in the paper's 2,000 failed
@@ -20,7 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +61,7 @@ class SavedProposal:
     privileged: dict
     labels: dict[int, ReviewAnswer]
     path: Path | None = None
+    source: dict = field(default_factory=dict)
 
     def qualified(self, h: int) -> bool:
         return self.labels[h].status == "A"
@@ -75,12 +79,13 @@ def _check_labels(labels) -> dict[int, ReviewAnswer]:
 
 def save_proposal(directory, *, instruction: str, current: dict[str, np.ndarray],
                   previews: dict[str, np.ndarray], privileged: dict, labels: dict[int, ReviewAnswer],
-                  name: str) -> Path:
+                  name: str, source: dict | None = None) -> Path:
     """Write one proposal as ``<directory>/proposal_<name>.npz``; returns the path.
 
     Shapes are checked (see the module docstring); ``privileged`` needs ``task``, ``variant``,
     ``action_mode``, ``episode_seed``, ``step``, ``sim_state`` and ``actions`` [16, d_a]
-    (``instructions`` defaults to ``"train"``).
+    (``instructions`` defaults to ``"train"``). ``source``: an optional JSON object kept in
+    ``meta["source"]`` (where the proposal came from).
     """
     from pact_rl.collectors.review import build_requests
 
@@ -97,6 +102,10 @@ def save_proposal(directory, *, instruction: str, current: dict[str, np.ndarray]
     meta = dict(format=FORMAT_VERSION, instruction=instruction, cameras=list(current),
                 labels={str(h): dict(status=a.status, blocked=None if a.blocked is None else int(a.blocked),
                                      reason=a.reason) for h, a in labels.items()})
+    if source is not None:
+        if not isinstance(source, dict):
+            raise TypeError(f"source: expected a JSON object (dict) or None, got {type(source).__name__}")
+        meta["source"] = json.loads(json.dumps(source))
     for k in _SCALARS:
         v = privileged.get(k, "train" if k == "instructions" else None)
         meta[k] = int(np.asarray(v).reshape(())) if k in ("episode_seed", "step") else str(v)
@@ -134,7 +143,7 @@ def load_proposals(directory) -> list[SavedProposal]:
             labels = {int(h): ReviewAnswer(a["status"], a["blocked"], a["reason"]) for h, a in meta["labels"].items()}
             out.append(SavedProposal(meta["instruction"], {c: z[f"current__{c}"] for c in cams},
                                      {c: z[f"previews__{c}"] for c in cams}, privileged,
-                                     _check_labels(labels), path))
+                                     _check_labels(labels), path, meta.get("source", {})))
     return out
 
 
@@ -157,8 +166,9 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
 
     Args:
         proposals: a sequence of :class:`SavedProposal` (e.g. :func:`load_proposals`).
-        reviewer: any :class:`Reviewer`; privileged facts are passed along (the replay reviewer
-            needs them, others ignore them).
+        reviewer: any :class:`Reviewer`, or a mapping ``{condition: Reviewer}`` (one reviewer per
+            input condition, e.g. learned reviewers each trained on its input); privileged facts
+            are passed along (the replay reviewer needs them, others ignore them).
         conditions: a subset of ``("previews", "current_only", "copied_current")``.
         deadline_s: the deadline of each request, as :func:`review_proposal`.
         progress: optional callable ``(done, total)``.
@@ -179,11 +189,18 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
     proposals = list(proposals)
     if not proposals:
         raise ValueError("proposals: expected at least one saved proposal, got none")
+    if isinstance(reviewer, dict):
+        missing = [c for c in conditions if c not in reviewer]
+        if missing:
+            raise ValueError(f"reviewer: the mapping has no reviewer for conditions {missing}")
+        per_condition = {c: reviewer[c] for c in conditions}
+    else:
+        per_condition = {c: reviewer for c in conditions}
     reviews: dict[str, list] = {c: [] for c in conditions}
     total = len(proposals) * len(conditions)
     for i, p in enumerate(proposals):
         for j, c in enumerate(conditions):
-            reviews[c].append(review_proposal(reviewer, instruction=p.instruction, current=p.current,
+            reviews[c].append(review_proposal(per_condition[c], instruction=p.instruction, current=p.current,
                                               previews=p.previews, inputs=c, privileged=p.privileged,
                                               deadline_s=deadline_s))
             if progress is not None:
@@ -298,7 +315,10 @@ def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("diagnose-review", help="FA/FR of a reviewer on saved proposals with replay labels, "
                                                "per reviewer-input condition")
     p.add_argument("proposals_dir", metavar="PROPOSALS_DIR", help="directory of proposal_*.npz files")
-    p.add_argument("--reviewer", required=True, choices=("replay", "vlm"))
+    p.add_argument("--reviewer", required=True, choices=("replay", "vlm", "learned"),
+                   help="learned: --reviewer-option checkpoint=PATH; a PATH with '{inputs}' names one "
+                        "reviewer per input condition (each trained on that input), e.g. "
+                        "checkpoint=runs/pr/reviewer_{inputs}/reviewer")
     p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root, e.g. http://127.0.0.1:8000/v1")
     p.add_argument("--model", default=None, help="vlm: model name")
     p.add_argument("--api-key-env", default="OPENAI_API_KEY",
@@ -316,12 +336,22 @@ def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _make_reviewer(args) -> Reviewer:
+def _make_reviewer(args) -> Reviewer | dict[str, Reviewer]:
     from pact_rl.cli import check_timeouts
 
     options = dict(args.reviewer_option or [])
     timeout_s = check_timeouts("diagnose-review", args.deadline_s, options.pop("timeout_s", args.timeout_s))
     try:
+        if args.reviewer == "learned":
+            from pact_rl.modules.learned_reviewer import LearnedReviewer
+
+            ckpt = options.pop("checkpoint", None)
+            if not ckpt:
+                raise ValueError("--reviewer learned needs --reviewer-option checkpoint=PATH")
+            if "{inputs}" in str(ckpt):
+                return {c: LearnedReviewer(str(ckpt).replace("{inputs}", c), inputs=c, **options)
+                        for c in args.conditions}
+            return LearnedReviewer(ckpt, **options)
         if args.reviewer == "replay":
             from pact_rl.modules.reviewers import ReplayReviewer
 
@@ -332,7 +362,7 @@ def _make_reviewer(args) -> Reviewer:
             raise SystemExit("diagnose-review --reviewer vlm needs --base-url and --model")
         key_env = None if str(args.api_key_env).lower() == "none" else args.api_key_env
         return VLMReviewer(args.base_url, args.model, api_key_env=key_env, **{"timeout_s": timeout_s, **options})
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, FileNotFoundError) as e:
         raise SystemExit(f"diagnose-review: bad reviewer configuration: {e}") from None
 
 
@@ -340,16 +370,24 @@ def cmd_diagnose_review(args) -> int:
     """``pact-rl diagnose-review``: builds the reviewer first (bad configuration fails before any
     review), loads the proposals, prints FA/FR per condition, optionally writes ``--json``."""
     reviewer = _make_reviewer(args)
+    reviewers = reviewer if isinstance(reviewer, dict) else {c: reviewer for c in args.conditions}
     try:
         proposals = load_proposals(args.proposals_dir)
         result = diagnose_review(proposals, reviewer, tuple(args.conditions), deadline_s=args.deadline_s)
     finally:
-        reviewer.close()
-    result["reviewer"] = reviewer.describe()
-    result["privileged"] = bool(reviewer.privileged)
+        for r in {id(r): r for r in reviewers.values()}.values():
+            r.close()
     from pact_rl.cli import reviewer_label
 
-    print(f"reviewer: {reviewer_label(result['reviewer'])}")
+    if isinstance(reviewer, dict):
+        result["reviewer"] = {c: r.describe() for c, r in reviewer.items()}
+        result["privileged"] = any(r.privileged for r in reviewer.values())
+        for c, r in result["reviewer"].items():
+            print(f"reviewer ({c}): {reviewer_label(r)}")
+    else:
+        result["reviewer"] = reviewer.describe()
+        result["privileged"] = bool(reviewer.privileged)
+        print(f"reviewer: {reviewer_label(result['reviewer'])}")
     print(f"proposals: {result['proposals']}   common valid: {result['common_valid']}   "
           f"failed prefixes: {result['failed_prefixes']}   qualified prefixes: {result['qualified_prefixes']}")
     header = f"{'reviewer input':<16} {'FA (%)':>7} {'FR (%)':>7} {'mean k':>7} {'exceptions':>10}"

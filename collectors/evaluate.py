@@ -91,7 +91,16 @@ def _vlm_reviewer(*, base_url: str | None = None, model: str | None = None,
     return VLMReviewer(base_url, model, api_key_env=api_key_env, **options)
 
 
-REVIEWERS: dict[str, Callable] = {"replay": _replay_reviewer, "vlm": _vlm_reviewer}
+def _learned_reviewer(*, checkpoint: str | None = None, **options):
+    from pact_rl.modules.learned_reviewer import LearnedReviewer
+
+    if not checkpoint:
+        raise ValueError("reviewer 'learned' needs checkpoint (--reviewer-option checkpoint=PATH or the name "
+                         "of a shipped policy with a reviewer, e.g. tiny-transfer-cube)")
+    return LearnedReviewer(checkpoint, **options)
+
+
+REVIEWERS: dict[str, Callable] = {"replay": _replay_reviewer, "vlm": _vlm_reviewer, "learned": _learned_reviewer}
 PRIVILEGED_REVIEWERS = {"replay"}
 
 
@@ -177,7 +186,7 @@ class EvalConfig:
         if self.reviewer == "none":
             self.reviewer = None
         if self.protocol == "pr" and self.reviewer is None:
-            raise ValueError("reviewer: protocol 'pr' needs a reviewer ('replay', 'vlm' or a "
+            raise ValueError("reviewer: protocol 'pr' needs a reviewer ('replay', 'vlm', 'learned' or a "
                              "Reviewer), got none")
         if self.protocol != "pr" and self.reviewer is not None:
             raise ValueError(f"reviewer: protocol {self.protocol!r} executes a fixed prefix without "

@@ -10,6 +10,8 @@ Where things live (one file per component; ``pact_rl.modules.<file>``):
 * ``flow``     — the joint flow transformer (``position_layout``, ``attention_mask``,
   ``FlowTransformer``), its CFM loss (``FlowMatchingLoss``) and Euler sampler (``JointFlowSampler``);
 * ``reviewers`` — Proposal Review reviewers (``VLMReviewer``, ``ReplayReviewer``);
+* ``learned_reviewer`` — the image-only learned reviewer (``ReviewerNet``, ``LearnedReviewer``) and
+  its checkpoints;
 * ``actor``    — the composed TorchRL actor (``PactWAMPolicy``) and its history-buffer transform.
 
 Names are imported lazily (``pact_rl.modules.history_tokens`` loads ``history`` on first use), so
@@ -29,6 +31,7 @@ _EXPORTS = {
     "flow": ("FlowConfig", "FlowTransformer", "PositionLayout", "position_layout", "attention_mask",
              "FlowMatchingLoss", "JointFlowSampler", "euler_integrate", "save_flow", "load_flow"),
     "reviewers": ("VLMReviewer", "ReplayReviewer"),
+    "learned_reviewer": ("ReviewerNet", "ReviewerNetConfig", "LearnedReviewer", "save_reviewer", "load_reviewer"),
     "actor": ("PactWAMPolicy", "history_transform", "save_policy", "load_policy"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -10,10 +10,18 @@ Subcommands:
 * ``tasks`` — the registered tasks, variants, cameras and action modes;
 * ``evaluate`` — closed-loop evaluation of a proposer under PR / full / Fixed-12 / Fixed-6 on fixed
   seeds; writes ``eval_info.json`` (``pact_rl.collectors.evaluate``);
+* ``harvest-proposals`` — w/o-PR episodes of a policy; saves random decisions with their decoded
+  previews and replay labels (``pact_rl.collectors.harvest``);
 * ``diagnose-review PROPOSALS_DIR`` — FA/FR of a reviewer on saved, replay-labelled proposals per
   reviewer-input condition (``pact_rl.collectors.diagnostics``).
-* ``pretrained list`` / ``pretrained info NAME`` — the shipped policy checkpoints with their training
-  and evaluation summaries, or one checkpoint's training record as JSON (``pact_rl.pretrained``).
+* ``pretrained list`` / ``pretrained info NAME`` — the shipped policy checkpoints, each with its size,
+  training record (steps, windows, dataset episodes and seeds, commit), every recorded evaluation
+  (protocol, successes/episodes, rate, 95% Wilson interval) and its shipped reviewer if it has one;
+  or one checkpoint's training record as JSON (``pact_rl.pretrained``);
+* ``train-codec`` / ``train-wam`` / ``train-reviewer`` — the training recipes
+  ``recipes/train_codec.py`` / ``train_wam.py`` / ``train_reviewer.py`` of the source checkout, every
+  argument passed on unchanged (``--config FILE``, ``--set KEY=VALUE``, ``--root``, ``--out``,
+  ``--resume``, ...); ``--help`` lists every config key with its default.
 
 The env benchmark is ``recipes/benchmark_env.py``.
 """
@@ -21,6 +29,7 @@ The env benchmark is ``recipes/benchmark_env.py``.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import sys
@@ -210,32 +219,81 @@ def reviewer_label(reviewer: dict | None) -> str:
 
 
 def _evaluation_line(e: dict) -> str:
+    """One recorded evaluation (``record.json`` → ``evaluation``): task, protocol, successes/episodes,
+    rate, 95% Wilson interval, then the variant, seeds and reviewer where recorded."""
     rate, ci = e.get("success_rate"), e.get("wilson_95")
-    parts = [str(e.get(k)) for k in ("task", "protocol") if e.get(k) is not None]
+    k, n = e.get("successes"), e.get("episodes")
+    counts = isinstance(k, int) and isinstance(n, int) and n > 0
+    if rate is None and counts:
+        rate = k / n
+    if not ci and counts:
+        from pact_rl.envs.experts.evaluate import wilson_interval
+
+        ci = wilson_interval(k, n)
+    parts = [str(e.get(key)) for key in ("task", "protocol") if e.get(key) is not None]
     if rate is not None:
-        parts.append(f"{e.get('successes', '?')}/{e.get('episodes', '?')} = {rate:.1%}")
+        parts.append(f"{'?' if k is None else k}/{'?' if n is None else n} = {rate:.1%}")
     if ci:
         parts.append(f"95% Wilson [{ci[0]:.1%}, {ci[1]:.1%}]")
-    return " ".join(parts) or json.dumps(e)
+    if not parts:
+        return json.dumps(e)
+    extra = [str(e["variant"])] if e.get("variant") else []
+    seeds = e.get("seeds")
+    if isinstance(seeds, (list, tuple)) and seeds:
+        extra.append(f"seeds {min(seeds)}..{max(seeds)}")
+    if "reviewer" in e:
+        extra.append(f"reviewer {e['reviewer'] or 'none'}" + (" (privileged)" if e.get("privileged") else ""))
+    return " ".join(parts) + (f" ({', '.join(extra)})" if extra else "")
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
+
+
+WALL_TIME_KEYS = ("wall_time_s", "wall_s", "elapsed_s", "train_wall_s")  # record.json, seconds
 
 
 def record_summary(record: dict) -> list[str]:
-    """Lines summarizing a shipped checkpoint's training record (``pact_rl.pretrained.info``); parts
-    the record lacks are left out."""
-    ds, model = record.get("dataset") or {}, (record.get("train_config") or {}).get("model") or {}
-    parts = [f"step {record['step']}"] if record.get("step") is not None else []
+    """Lines summarizing a shipped checkpoint's training record (``pact_rl.pretrained.info``):
+    training (steps, windows seen, model, wall time, commit), dataset (env, episodes, seeds) and
+    every recorded evaluation; parts the record lacks are left out."""
+    ds, train_config = record.get("dataset") or {}, record.get("train_config") or {}
+    model, train = train_config.get("model") or {}, train_config.get("train") or {}
+    step = record.get("step")
+    parts = [f"step {step}"] if step is not None else []
+    batch = train.get("batch_size")
+    if isinstance(step, int) and isinstance(batch, int):
+        parts.append(f"{step * batch:,} windows (batch {batch})")
     parts += [f"{k} {model[k]}" for k in ("preset", "variant", "allocation") if model.get(k) is not None]
-    if ds.get("episodes") is not None:
-        seeds = ds.get("episode_seeds") or []
-        parts.append(f"{ds['episodes']} episodes ({ds.get('train_episodes', '?')} train / "
-                     f"{ds.get('val_episodes', '?')} val)" + (f", seeds {min(seeds)}..{max(seeds)}" if seeds else ""))
+    wall = next((record[k] for k in WALL_TIME_KEYS if isinstance(record.get(k), (int, float))), None)
+    if wall is not None:
+        parts.append(f"wall time {_duration(wall)}")
+    if isinstance(record.get("runs"), int) and record["runs"] > 1:
+        parts.append(f"{record['runs']} invocations (resumed)")
     commit = record.get("commit")
     parts.append((f"commit {commit[:12]}" + (" (dirty tree)" if record.get("dirty") else "")) if commit
                  else "commit unknown")
+    lines = [f"trained: {', '.join(parts)}"]
+    data = []
+    env = ds.get("env") or {}
+    if env:
+        data.append(" ".join(str(env[k]) for k in ("task", "variant", "action_mode") if env.get(k)))
+    if ds.get("episodes") is not None:
+        data.append(f"{ds['episodes']} episodes ({ds.get('train_episodes', '?')} train / "
+                    f"{ds.get('val_episodes', '?')} val)")
+    seeds = ds.get("episode_seeds") or []
+    if seeds:
+        data.append(f"seeds {min(seeds)}..{max(seeds)}")
+    if data:
+        lines.append(f"dataset: {', '.join(d for d in data if d)}")
     evals = record.get("evaluation")
     evals = [evals] if isinstance(evals, dict) else (evals or [])
-    return [f"trained: {', '.join(parts)}"] + ([f"eval: {_evaluation_line(e)}" for e in evals]
-                                              or ["eval: none recorded"])
+    return lines + ([f"eval: {_evaluation_line(e)}" for e in evals] or ["eval: none recorded"])
+
+
+def _folder_size(folder: Path) -> tuple[int, int]:
+    files = [f for f in folder.rglob("*") if f.is_file()]
+    return len(files), sum(f.stat().st_size for f in files)
 
 
 def cmd_pretrained_list(args) -> int:
@@ -250,11 +308,19 @@ def cmd_pretrained_list(args) -> int:
         return 0
     for n in names:
         folder = pretrained.path(n, root=args.root)
-        size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+        size = _folder_size(folder)[1]
         dtype = pretrained.policy_info(n, root=args.root).get("weights_dtype", "?")
         print(f"{n}  {dtype}  {size / 1e6:.1f} MB  {folder}")
-        for line in record_summary(pretrained.info(n, root=args.root)):
-            print(f"  {line}")
+        try:
+            record = pretrained.info(n, root=args.root)
+        except (OSError, json.JSONDecodeError) as e:
+            print(f"  no readable training record ({folder / 'record.json'}: {e.__class__.__name__})")
+        else:
+            for line in record_summary(record):
+                print(f"  {line}")
+        if (folder / "reviewer").is_dir():  # an optional shipped reviewer beside the policy
+            count, rsize = _folder_size(folder / "reviewer")
+            print(f"  reviewer: reviewer/ ({count} files, {rsize / 1e6:.1f} MB)")
     return 0
 
 
@@ -266,6 +332,128 @@ def cmd_pretrained_info(args) -> int:
     except ValueError as e:
         raise SystemExit(f"pact-rl pretrained info: error: {e}") from None
     return 0
+
+
+# ---------------------------------------------------------------------------- training recipes
+RECIPE_COMMANDS = {"train-codec": "train_codec", "train-wam": "train_wam", "train-reviewer": "train_reviewer"}
+RECIPES_ENV_VAR = "PACT_RL_RECIPES"
+
+
+def recipes_dir() -> Path:
+    """Where the ``train-*`` commands find the recipes: ``$PACT_RL_RECIPES`` when set, else the
+    ``recipes/`` folder of the source checkout this package runs from (the recipes are scripts, not
+    part of the installed package)."""
+    env = os.environ.get(RECIPES_ENV_VAR)
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "recipes"
+
+
+class _RecipeHelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The recipe's description and the config epilog as written; a flag's default where it has one."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if ("%(default)" not in text and action.option_strings and d is not None and d is not False
+                and d is not argparse.SUPPRESS and d != []):
+            text += " (default: %(default)s)"
+        return text
+
+
+def _flatten(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            yield from _flatten(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def recipe_defaults(module, name: str) -> tuple[Path, dict | None]:
+    """(path, defaults) of a recipe's default config: its ``DEFAULT_CONFIG`` file (else
+    ``recipes/<name>.json``), completed and validated through its ``config_from_dict`` /
+    ``config_to_dict`` when it has them; ``None`` when there is no such file."""
+    path = Path(getattr(module, "DEFAULT_CONFIG", None) or recipes_dir() / f"{name}.json")
+    if not path.is_file():
+        return path, None
+    d = json.loads(path.read_text())
+    to_dict, from_dict = getattr(module, "config_to_dict", None), getattr(module, "config_from_dict", None)
+    if callable(to_dict) and callable(from_dict):
+        try:
+            d = to_dict(from_dict(d))
+        except (TypeError, ValueError):
+            pass  # the recipe itself reports a bad default file when it runs
+    return path, d
+
+
+def recipe_epilog(module, name: str) -> str:
+    """Every config key of a recipe with its default, as ``--help`` lists them."""
+    path, d = recipe_defaults(module, name)
+    if d is None:
+        return f"config defaults: no default config file ({path})"
+    rows = list(_flatten(d))
+    width = max((len(k) for k, _ in rows), default=0)
+    return "\n".join([f"config keys and their defaults ({path});",
+                      "--config FILE replaces the file, --set KEY=VALUE overrides one key (VALUE as JSON, else a string):",
+                      *(f"  {k:<{width}} = {json.dumps(v)}" for k, v in rows)])
+
+
+def _name_parsers(module, name: str, prog: str) -> None:
+    """Make the top-level argument parser the recipe builds say ``prog`` (usage, errors) and end its
+    ``--help`` with the config defaults: the recipe's ``argparse`` is swapped for a copy whose
+    ``ArgumentParser`` does that (the recipe module is this command's own, freshly loaded)."""
+    import types
+
+    class RecipeParser(argparse.ArgumentParser):
+        def __init__(self, *args, **kwargs):
+            if not args and "prog" not in kwargs:  # subparsers get their prog from their parent
+                kwargs["prog"] = prog
+                kwargs.setdefault("formatter_class", _RecipeHelpFormatter)
+                epilog = recipe_epilog(module, name)
+                kwargs["epilog"] = f"{kwargs['epilog']}\n\n{epilog}" if kwargs.get("epilog") else epilog
+            super().__init__(*args, **kwargs)
+
+    if getattr(module, "argparse", None) is argparse:
+        shim = types.ModuleType("argparse")
+        shim.__dict__.update(vars(argparse))
+        shim.ArgumentParser = RecipeParser
+        module.argparse = shim
+    if getattr(module, "ArgumentParser", None) is argparse.ArgumentParser:
+        module.ArgumentParser = RecipeParser
+
+
+def load_recipe(name: str, *, prog: str | None = None):
+    """Import ``recipes/<name>.py`` (``recipes_dir()``) as module ``name``, as the recipe tests do; with
+    ``prog``, the parser it builds is named ``prog`` and its ``--help`` lists the config defaults. A
+    missing recipe is a ``SystemExit`` naming the path looked at."""
+    path = recipes_dir() / f"{name}.py"
+    if not path.is_file():
+        raise SystemExit(f"{prog or 'pact-rl'}: error: no recipe {path}: the train-* commands run the recipes of "
+                         f"a source checkout (pip install -e . from it, or set {RECIPES_ENV_VAR} to its "
+                         f"recipes/ folder)")
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses resolve string annotations through sys.modules
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(name, None)
+        raise
+    if prog:
+        _name_parsers(module, name, prog)
+    return module
+
+
+def run_recipe(command: str, argv: list[str]) -> int:
+    """``pact-rl train-*``: the recipe's ``cli(argv)`` (else ``main(argv)``) on the arguments as given."""
+    module = load_recipe(RECIPE_COMMANDS[command], prog=f"pact-rl {command}")
+    entry = getattr(module, "cli", None) or getattr(module, "main", None)
+    if not callable(entry):
+        raise SystemExit(f"pact-rl {command}: error: {module.__file__} has neither cli(argv) nor main(argv)")
+    result = entry(list(argv))
+    return result if isinstance(result, int) and not isinstance(result, bool) else 0
+
+
+def cmd_recipe(args) -> int:
+    return run_recipe(args.command, args.recipe_argv)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -312,7 +500,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.02, help="scripted: Gaussian noise std")
     p.add_argument("--bad-prob", type=float, default=0.0, help="scripted: bad-proposal probability")
     p.add_argument("--bad-scale", type=float, default=0.3, help="scripted: bad-proposal offset std")
-    p.add_argument("--reviewer", default="none", choices=("replay", "vlm", "none"))
+    p.add_argument("--reviewer", default="none", choices=("replay", "vlm", "learned", "none"),
+                   help="learned: --reviewer-option checkpoint=PATH or a shipped policy name (tiny-transfer-cube)")
     p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root")
     p.add_argument("--model", default=None, help="vlm: model name")
     p.add_argument("--api-key-env", default="OPENAI_API_KEY",
@@ -351,15 +540,30 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tasks", help="list the registered tasks and their options")
     p.set_defaults(func=cmd_tasks)
 
+    what = {"train-codec": "train the image codec", "train-wam": "train the world-action model",
+            "train-reviewer": "train a reviewer"}
+    for command, name in RECIPE_COMMANDS.items():  # every argument goes to the recipe as it is
+        p = sub.add_parser(command, add_help=False, help=f"{what[command]}: recipes/{name}.py, same flags and "
+                                                         f"--set KEY=VALUE overrides (--help: config defaults)")
+        p.set_defaults(func=cmd_recipe, recipe_argv=[], forward_argv=True)
+
     from pact_rl.collectors.diagnostics import add_diagnose_review_parser
 
     add_diagnose_review_parser(sub)  # pact-rl diagnose-review PROPOSALS_DIR --reviewer replay|vlm
+    from pact_rl.collectors.harvest import add_harvest_parser
+
+    add_harvest_parser(sub)  # pact-rl harvest-proposals --proposer policy --proposer-option checkpoint=...
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if getattr(args, "forward_argv", False):  # pact-rl train-*: the recipe parses its own arguments
+        args.recipe_argv = extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     return args.func(args)
 
 
