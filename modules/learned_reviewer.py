@@ -293,6 +293,7 @@ def _resolve(checkpoint) -> Path:
 
     try:
         folder = pretrained.path(str(checkpoint))
+        pretrained.check_files(folder / "reviewer") if (folder / "reviewer").is_dir() else None
     except (FileNotFoundError, ValueError):
         raise FileNotFoundError(f"checkpoint: {checkpoint!r} is neither a reviewer folder (reviewer.json) "
                                 f"nor a shipped policy with a reviewer (pact_rl.pretrained.list(): "

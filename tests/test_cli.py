@@ -13,7 +13,8 @@ from pact_rl.envs.experts.evaluate import wilson_interval
 def test_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "pact_rl.cli", "--help"], capture_output=True,
                          text=True, check=True).stdout
-    for sub in ("demo", "experts", "collect", "dataset", "tasks", "evaluate", "diagnose-review"):
+    for sub in ("demo", "experts", "collect", "dataset", "tasks", "evaluate", "diagnose-review", "pretrained",
+                "train-codec", "train-wam", "train-reviewer"):
         assert sub in out
 
 

@@ -13,6 +13,8 @@ checkpoint::
     flow.safetensors/.json save_flow layout (bf16 exports: bf16 matrices, fp32 fingerprint)
     codec.safetensors/.json only when the history encoder does not hold the codec
     normalizers/action.json, normalizers/latents.<cam>.json
+    reviewer/              optional: the learned Proposal Review reviewer of this policy's proposals
+                           (reviewer.json + reviewer.safetensors; ``pact_rl.pretrained.reviewer(name)``)
 
 Loading never runs code: every file must be ``.json`` or ``.safetensors`` (no pickle, no
 ``train_state.pt``, no Python), Hugging Face configs must not name remote code (``auto_map``), and
@@ -32,6 +34,7 @@ Examples:
     >>> record = pretrained.info("tiny-transfer-cube")   # train_config, dataset, commit, evaluation
     >>> policy = pretrained.load("tiny-transfer-cube", steps=10)   # a PactWAMPolicy
     >>> policy.history_encoder.features.codec   # the codec (the history backend and previews' decoder)
+    >>> reviewer = pretrained.reviewer("tiny-transfer-cube")   # its learned Proposal Review reviewer
 """
 
 from __future__ import annotations
@@ -45,7 +48,8 @@ from pathlib import Path
 from pact_rl._lazy import lazy_exports
 
 __all__ = ["ENV_VAR", "PACKAGE_DIR", "PRETRAINED_FORMAT", "MAX_BYTES", "CheckpointNotFound", "roots", "list",
-           "info", "path", "policy_info", "resolve", "is_shipped", "load", "check_files", "weights_digest",
+           "info", "path", "policy_info", "resolve", "is_shipped", "load", "reviewer", "has_reviewer",
+           "check_files", "weights_digest",
            "export_pretrained", "action_difference", "check_bf16"]
 
 ENV_VAR = "PACT_RL_PRETRAINED"
@@ -212,6 +216,26 @@ def load(name: str | os.PathLike, *, root: str | os.PathLike | None = None, step
     _check("flow (flow.safetensors)", folder, flow_fingerprint(flow), meta, "flow_fingerprint")
     return assemble_policy(meta, encoder, flow, codec, folder / "normalizers", steps=steps, bf16=bf16,
                            generator=generator, map_location=map_location, reuse_context_kv=reuse_context_kv)
+
+
+def has_reviewer(name: str | os.PathLike, *, root: str | os.PathLike | None = None) -> bool:
+    """Whether the shipped checkpoint ships a learned Proposal Review reviewer (``reviewer/``)."""
+    folder = Path(name) if Path(name).exists() else path(name, root=root)
+    return (folder / "reviewer" / "reviewer.json").is_file()
+
+
+def reviewer(name: str | os.PathLike, *, root: str | os.PathLike | None = None, **options):
+    """The learned reviewer shipped with policy ``name``
+    (:class:`pact_rl.modules.learned_reviewer.LearnedReviewer` from ``<folder>/reviewer/``; it reviews
+    that policy's own proposals). ``options`` go to ``LearnedReviewer`` (e.g. ``num_threads``)."""
+    from pact_rl.modules.learned_reviewer import LearnedReviewer
+
+    folder = Path(name) if Path(name).exists() else path(name, root=root)
+    sub = folder / "reviewer"
+    if not (sub / "reviewer.json").is_file():
+        raise FileNotFoundError(f"pretrained {folder.name!r}: no reviewer shipped ({sub}/reviewer.json missing)")
+    check_files(sub)
+    return LearnedReviewer(sub, **options)
 
 
 def weights_digest(module) -> str:
