@@ -127,15 +127,23 @@ class ReviewerNet(TensorDictModuleBase):
         nn.init.normal_(self.cls, std=0.02)
 
     # ------------------------------------------------------------------ pieces
-    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 ``[B, C, 5, 3, S, S]`` → frame tokens ``[B, C, 5, width]`` (slot and camera
-        embeddings added). Training encodes a proposal once and reads it at every h."""
+    def frame_features(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 ``[B, C, N, 3, S, S]`` (slot 0 the current frame) → CNN features ``[B, C, N, width]``
+        of each frame stacked with its difference to the current frame (what moved)."""
         B, C, N = frames.shape[:3]
         x = frames.float().div(255.0)
         diff = x - x[:, :, :1]
-        h = torch.cat([x, diff], dim=3).flatten(0, 2)  # [B*C*5, 6, S, S]
-        tok = self.proj(self.cnn(h)).view(B, C, N, -1)
-        return tok + self.slot[None, None] + self.camera[None, :, None]
+        h = torch.cat([x, diff], dim=3).flatten(0, 2)  # [B*C*N, 6, S, S]
+        return self.proj(self.cnn(h)).view(B, C, N, -1)
+
+    def embed(self, features: torch.Tensor) -> torch.Tensor:
+        """Frame features ``[B, C, 5, width]`` + slot and camera embeddings."""
+        return features + self.slot[None, None] + self.camera[None, :, None]
+
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 ``[B, C, 5, 3, S, S]`` → frame tokens ``[B, C, 5, width]`` (slot and camera
+        embeddings added). Training encodes a proposal once and reads it at every h."""
+        return self.embed(self.frame_features(frames))
 
     def read(self, tokens: torch.Tensor, preview_mask: torch.Tensor, horizon: torch.Tensor,
              instruction: torch.Tensor) -> torch.Tensor:
@@ -293,13 +301,13 @@ def _resolve(checkpoint) -> Path:
 
     try:
         folder = pretrained.path(str(checkpoint))
-        pretrained.check_files(folder / "reviewer") if (folder / "reviewer").is_dir() else None
     except (FileNotFoundError, ValueError):
         raise FileNotFoundError(f"checkpoint: {checkpoint!r} is neither a reviewer folder (reviewer.json) "
                                 f"nor a shipped policy with a reviewer (pact_rl.pretrained.list(): "
                                 f"{pretrained.list()})") from None
     if not (folder / "reviewer" / "reviewer.json").is_file():
         raise FileNotFoundError(f"checkpoint: the shipped policy {checkpoint!r} ({folder}) has no reviewer/ folder")
+    pretrained.check_files(folder / "reviewer")  # shipped folders hold only JSON and safetensors
     return folder / "reviewer"
 
 

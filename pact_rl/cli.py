@@ -13,7 +13,7 @@ Subcommands:
 * ``harvest-proposals`` — w/o-PR episodes of a policy; saves random decisions with their decoded
   previews and replay labels (``pact_rl.collectors.harvest``);
 * ``diagnose-review PROPOSALS_DIR`` — FA/FR of a reviewer on saved, replay-labelled proposals per
-  reviewer-input condition (``pact_rl.collectors.diagnostics``).
+  reviewer-input condition (``pact_rl.collectors.diagnostics``);
 * ``pretrained list`` / ``pretrained info NAME`` — the shipped policy checkpoints, each with its size,
   training record (steps, windows, dataset episodes and seeds, commit), every recorded evaluation
   (protocol, successes/episodes, rate, 95% Wilson interval) and its shipped reviewer if it has one;
@@ -296,6 +296,22 @@ def _folder_size(folder: Path) -> tuple[int, int]:
     return len(files), sum(f.stat().st_size for f in files)
 
 
+def reviewer_summary(folder: Path) -> str:
+    """A shipped reviewer folder (``<checkpoint>/reviewer/``): its input condition and weights dtype
+    where ``reviewer.json`` says, file count and total size."""
+    count, size = _folder_size(folder)
+    parts = []
+    try:
+        meta = json.loads((folder / "reviewer.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        parts.append("no readable reviewer.json")
+    else:
+        parts += [f"inputs {meta['inputs']}"] if isinstance(meta, dict) and meta.get("inputs") else []
+        parts += [str(meta["weights_dtype"])] if isinstance(meta, dict) and meta.get("weights_dtype") else []
+    parts += [f"{count} file{'s' if count != 1 else ''}", f"{size / 1e6:.1f} MB"]
+    return f"reviewer/ ({', '.join(parts)})"
+
+
 def cmd_pretrained_list(args) -> int:
     from pact_rl import pretrained
 
@@ -318,9 +334,8 @@ def cmd_pretrained_list(args) -> int:
         else:
             for line in record_summary(record):
                 print(f"  {line}")
-        if (folder / "reviewer").is_dir():  # an optional shipped reviewer beside the policy
-            count, rsize = _folder_size(folder / "reviewer")
-            print(f"  reviewer: reviewer/ ({count} files, {rsize / 1e6:.1f} MB)")
+        if (folder / "reviewer").is_dir():  # optional: a learned reviewer of this policy (pretrained.reviewer)
+            print(f"  reviewer: {reviewer_summary(folder / 'reviewer')}")
     return 0
 
 

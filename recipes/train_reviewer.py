@@ -257,7 +257,10 @@ def request_logits(net, frames: torch.Tensor, words: torch.Tensor, inputs: str) 
     """Logits ``[B, 4 (h), 5]`` of the four requests of each proposal (frames encoded once)."""
     B = frames.shape[0]
     f, mask = condition_inputs(frames, inputs)
-    tok = net.encode_frames(f)
+    if inputs == "previews":
+        tok = net.encode_frames(f)
+    else:  # every slot holds the current frame (copied) or nothing (masked): encode it once
+        tok = net.embed(net.frame_features(f[:, :, :1]).expand(-1, -1, f.shape[2], -1))
     tok = tok.repeat_interleave(len(CHECKPOINTS), dim=0)
     horizon = torch.tensor(CHECKPOINTS).repeat(B)
     return net.read(tok, mask, horizon, words.repeat_interleave(len(CHECKPOINTS), dim=0)).view(B, len(CHECKPOINTS), -1)
