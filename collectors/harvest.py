@@ -44,7 +44,8 @@ from tensordict.nn import TensorDictModuleBase
 from pact_rl.collectors.planner import IMAGE_KEY, to_uint8
 from pact_rl.collectors.proposers import CHUNK_KEY, HORIZON, forecast_key
 
-__all__ = ["HARVEST_FORMAT", "HarvestingProposer", "harvest_proposals", "add_harvest_parser", "cmd_harvest"]
+__all__ = ["HARVEST_FORMAT", "HarvestingProposer", "harvest_proposals", "relabel_proposals", "add_harvest_parser",
+           "cmd_harvest"]
 
 HARVEST_FORMAT = "pact_rl.harvest/1"
 _SIM_KEYS = ("episode_seed", ("sim", "state"), ("sim", "step"))
@@ -227,6 +228,48 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
               "wall_s": time.perf_counter() - t0}
     write_json_atomic(out / "harvest.json", record)
     return record
+
+
+def relabel_proposals(out, labeller=None) -> dict:
+    """Label every saved proposal of ``out`` again (after the labeller's criteria changed), rewriting
+    each file atomically, and update ``harvest.json``'s label counts when there is one. Returns
+    ``{"proposals", "changed" (proposals with any label changed), "labels" ({h: {"A", "R", "U"}})}``."""
+    import os
+
+    from pact_rl.collectors.diagnostics import load_proposals, save_proposal
+    from pact_rl.collectors.review import CHECKPOINTS
+    from pact_rl.modules.reviewers import ReplayReviewer
+
+    out = Path(out)
+    labeller = labeller or ReplayReviewer()
+    counts = {str(h): {"A": 0, "R": 0, "U": 0} for h in CHECKPOINTS}
+    changed = 0
+    proposals = load_proposals(out)
+    try:
+        for p in proposals:
+            labels = labeller.label_prefixes(p.privileged)
+            if any((labels[h].status, labels[h].blocked) != (p.labels[h].status, p.labels[h].blocked)
+                   for h in CHECKPOINTS):
+                changed += 1
+            tmp = out / "_relabel"
+            written = save_proposal(tmp, instruction=p.instruction, current=p.current, previews=p.previews,
+                                    privileged=p.privileged, labels=labels,
+                                    name=p.path.stem.removeprefix("proposal_"), source=p.source)
+            os.replace(written, p.path)
+            for h, a in labels.items():
+                counts[str(h)][a.status] += 1
+    finally:
+        labeller.close()
+        shutil.rmtree(out / "_relabel", ignore_errors=True)
+    manifest = out / "harvest.json"
+    if manifest.exists():
+        from pact_rl.collectors.evaluate import write_json_atomic
+
+        record = json.loads(manifest.read_text())
+        record["labels"] = counts
+        record.setdefault("relabelled", []).append({"labeller": repr(labeller), "changed": changed})
+        write_json_atomic(manifest, record)
+    return {"proposals": len(proposals), "changed": changed, "labels": counts}
 
 
 # -------------------------------------------------------------------------------------- the CLI

@@ -490,6 +490,9 @@ class _Scene:
         self.finger = np.array([n.startswith("vx300s_") and n.endswith(_FINGER_SUFFIXES) for n in names])
         free = [m.jnt_bodyid[j] for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
         self.objects = np.array([b for b in free if not m.body(b).name.startswith("distractor_")], int)
+        free_j = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
+                  and not m.body(m.jnt_bodyid[j]).name.startswith("distractor_")]
+        self.obj_vz_dof = np.array([m.jnt_dofadr[j] + 2 for j in free_j], int)  # world-frame z velocity
         self.geom_body = m.geom_bodyid.copy()
         self.grippers = np.array([m.body(f"vx300s_{s}/gripper_link").id for s in ("left", "right")])
 
@@ -506,6 +509,7 @@ class _Trace:
         self.obj_finger: list[np.ndarray] = []  # bool [n_obj]: touching any finger
         self.grip_pos: list[np.ndarray] = []  # [2, 3]
         self.grip_open: list[np.ndarray] = []  # [2] normalized opening
+        self.obj_vz0 = np.zeros(0)  # [n_obj] vertical velocity at the decision state (m/s)
         self.max_stage = 0
         self.ended = False  # the episode ended (success or divergence) before 16 steps
 
@@ -529,7 +533,12 @@ class ReplayReviewer(Reviewer):
        grazing from crashes; joint noise of 0.15 rad gives 17–90 mm.);
     3. **drop** (``drop_check``) — the task's stage falls below the highest stage reached so far
        in the prefix (decision state included) *while* an object that touched a finger earlier in
-       the prefix now touches none and falls faster than ``drop_speed`` m/s → R. Both halves are
+       the prefix has touched no finger for the last ``drop_steps`` steps (default 3: a grasp that
+       slips and catches the object again within two steps is not a drop) and fell faster than
+       ``drop_speed`` m/s over them → R, at the step that confirms it. An object already
+       falling faster than ``drop_speed`` at the decision state was released by an earlier chunk: its
+       fall is not this proposal's drop (no proposal can undo it, and vetoing every resample would
+       abort the episode), unless a finger touches it again during the prefix. Both halves are
        needed: stage flicker during hand-overs, and deliberate releases over a bin (stage does not
        fall), are not drops. A prop dropped mid-air in ``sorting`` lowers no stage and is not
        detected (it then fails the progress test at most);
@@ -552,7 +561,8 @@ class ReplayReviewer(Reviewer):
     privileged = True  # it replays the proposal in a simulator: state no deployed reviewer has
 
     def __init__(self, *, progress_required: bool = True, collision_threshold: float = 0.002,
-                 drop_check: bool = True, drop_speed: float = 0.05, progress_margin: float = 0.005,
+                 drop_check: bool = True, drop_speed: float = 0.05, drop_steps: int = 3,
+                 progress_margin: float = 0.005,
                  cache_size: int = 64):
         for name, v in (("collision_threshold", collision_threshold), ("drop_speed", drop_speed),
                         ("progress_margin", progress_margin)):
@@ -562,6 +572,9 @@ class ReplayReviewer(Reviewer):
         self.collision_threshold = float(collision_threshold)
         self.drop_check = bool(drop_check)
         self.drop_speed = float(drop_speed)
+        if isinstance(drop_steps, bool) or not isinstance(drop_steps, int) or drop_steps < 1:
+            raise ValueError(f"drop_steps: expected an int >= 1, got {drop_steps!r}")
+        self.drop_steps = drop_steps
         self.progress_margin = float(progress_margin)
         self._replayers: dict[tuple, tuple] = {}  # config -> (SimReplayer, _Scene, lock)
         self._lock = threading.Lock()
@@ -570,13 +583,14 @@ class ReplayReviewer(Reviewer):
 
     def config(self) -> dict:
         return {"progress_required": self.progress_required, "collision_threshold": self.collision_threshold,
-                "drop_check": self.drop_check, "drop_speed": self.drop_speed,
+                "drop_check": self.drop_check, "drop_speed": self.drop_speed, "drop_steps": self.drop_steps,
                 "progress_margin": self.progress_margin}
 
     def __repr__(self) -> str:
         return (f"ReplayReviewer(progress_required={self.progress_required}, "
                 f"collision_threshold={self.collision_threshold:g}, drop_check={self.drop_check}, "
-                f"drop_speed={self.drop_speed:g}, progress_margin={self.progress_margin:g})")
+                f"drop_speed={self.drop_speed:g}, drop_steps={self.drop_steps}, "
+                f"progress_margin={self.progress_margin:g})")
 
     # ------------------------------------------------------------------ inputs
     @staticmethod
@@ -661,6 +675,7 @@ class ReplayReviewer(Reviewer):
             tr.max_stage = rep.env.task.max_stage
             ts = rep.restore(p["episode_seed"], p["sim_state"], p["step"])
             self._observe(rep.env, scene, ts.observation, tr)
+            tr.obj_vz0 = rep.env.physics.data.qvel[scene.obj_vz_dof].copy()
             if tr.stage[0] < tr.max_stage and not tr.diverged[0]:
                 for a in p["actions"]:  # step by step: the contacts are read from the live physics
                     ts = rep.env.step(a)
@@ -680,7 +695,10 @@ class ReplayReviewer(Reviewer):
         at step s uses steps ≤ s only, so the prefix h fails exactly when step ≤ h."""
         from pact_rl.envs.constants import CONTROL_DT
 
-        ever_held = tr.obj_finger[0].copy()
+        # an object already falling at the decision state was released before this proposal: its
+        # fall is not this proposal's drop (unless a finger touches it again during the prefix)
+        already = tr.obj_vz0 < -self.drop_speed if len(tr.obj_vz0) == len(tr.obj_finger[0]) else False
+        ever_held = tr.obj_finger[0] & ~already
         best = tr.stage[0]
         for s in range(1, tr.n_steps + 1):
             if tr.diverged[s]:
@@ -691,12 +709,14 @@ class ReplayReviewer(Reviewer):
             if tr.pen_arm_table[s] > self.collision_threshold:
                 return s, (f"collision: arm-table contact {tr.pen_arm_table[s] * 1e3:.1f} mm deep at step {s} "
                            f"(threshold {self.collision_threshold * 1e3:g} mm)")
-            if self.drop_check and tr.stage[s] < best:
-                vz = (tr.obj_pos[s][:, 2] - tr.obj_pos[s - 1][:, 2]) / CONTROL_DT
-                falling = ever_held & ~tr.obj_finger[s] & (vz < -self.drop_speed)
+            if self.drop_check and tr.stage[s] < best and s >= self.drop_steps:
+                w = self.drop_steps  # released for w consecutive steps and falling over them
+                free = ~np.stack(tr.obj_finger[s - w + 1: s + 1]).any(0)
+                vz = (tr.obj_pos[s][:, 2] - tr.obj_pos[s - w][:, 2]) / (w * CONTROL_DT)
+                falling = ever_held & free & (vz < -self.drop_speed)
                 if falling.any():
-                    return s, (f"drop: stage fell {best} -> {tr.stage[s]} at step {s} with a released object "
-                               f"falling at {-vz[falling].max():.2f} m/s")
+                    return s, (f"drop: stage fell {best} -> {tr.stage[s]} by step {s} with an object released "
+                               f"for {w} steps, falling at {-vz[falling].max():.2f} m/s")
             best = max(best, tr.stage[s])
             ever_held |= tr.obj_finger[s]
         return None

@@ -2,8 +2,11 @@
 
 Subcommands:
 
-* ``demo`` — the main job on embedded defaults for now: run a task's scripted expert, write a rerun
-  recording (``.rrd``) and a PNG contact sheet of the episode, and print where they are;
+* ``demo`` — the main job: the shipped model ``tiny-transfer-cube`` closed-loop with Proposal Review
+  (its learned reviewer) and with Full on the same seeds; writes each protocol's ``eval_info.json``
+  and rerun recordings, a "forecast vs reality" sheet and a protocol plot, and prints the table
+  (``pact_rl.demo``); ``demo --expert``: a task's scripted expert, a rerun recording (``.rrd``) and a
+  PNG contact sheet of the episode;
 * ``experts`` — expert success over seeds with a 95% Wilson interval (``--json`` writes the record);
 * ``collect`` — record scripted-expert demonstrations as a LeRobot v3.0 dataset;
 * ``dataset info ROOT`` — episodes, frames, fps, cameras, tasks and feature shapes of a dataset;
@@ -51,11 +54,42 @@ def _env_args(p: argparse.ArgumentParser, *, cameras: bool = True) -> None:
 
 
 def cmd_demo(args) -> int:
+    """``pact-rl demo``: the shipped model under PR and Full (``pact_rl.demo.run_demo``);
+    ``--expert``: one scripted-expert episode, its ``.rrd`` and contact sheet. Each mode's own
+    flags default to ``None`` in the parser, so a flag of the other mode is an error, not ignored."""
+    expert_flags = {"variant": "clean", "action_mode": "joint", "cameras": None, "image_size": 96}
+    model_flags = {"episodes": 2, "protocols": ["pr", "full"], "checkpoint": "tiny-transfer-cube",
+                   "reviewer_checkpoint": None, "workers": None, "max_steps": 300}
+    own, other = (expert_flags, model_flags) if args.expert else (model_flags, expert_flags)
+    given = [k for k in other if getattr(args, k) is not None]
+    if given:
+        flags = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise SystemExit(f"pact-rl demo: error: {flags} {'is' if len(given) == 1 else 'are'} "
+                         f"{'a flag' if len(given) == 1 else 'flags'} of "
+                         f"{'the model demo (without --expert)' if args.expert else 'pact-rl demo --expert'}")
+    for k, v in own.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    if not args.expert:
+        from pact_rl.demo import run_demo
+
+        if args.episodes < 1:
+            raise SystemExit(f"pact-rl demo: error: --episodes must be >= 1, got {args.episodes}")
+        try:
+            run_demo(task=args.task, seed=args.seed, episodes=args.episodes, protocols=args.protocols,
+                     checkpoint=args.checkpoint, reviewer_checkpoint=args.reviewer_checkpoint,
+                     workers=args.workers, max_steps=args.max_steps, out=args.out, progress=not args.quiet)
+        except (ValueError, TypeError, FileNotFoundError) as e:
+            raise SystemExit(f"pact-rl demo: error: {e}") from None
+        return 0
+
+    from pact_rl.envs import CAMERAS
     from pact_rl.envs import constants as C
     from pact_rl.envs import make_dm_env
     from pact_rl.envs.experts.evaluate import run_expert_episode
     from pact_rl.recording import EpisodeRecorder
 
+    args.cameras = list(CAMERAS) if args.cameras is None else args.cameras
     env = make_dm_env(args.task, variant=args.variant, cameras=tuple(args.cameras),
                       image_size=args.image_size, action_mode=args.action_mode, seed=args.seed)
     names = C.JOINT_NAMES if args.action_mode == "joint" else C.EE_NAMES
@@ -475,9 +509,33 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pact-rl", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("demo", help="run a scripted expert; write a rerun .rrd and a PNG contact sheet")
-    _env_args(p)
+    p = sub.add_parser("demo", help="the shipped model closed-loop with Proposal Review and Full: recordings, "
+                                    "a forecast-vs-reality sheet, a plot, a table (--expert: a scripted expert episode)",
+                       description="Runs the shipped model closed-loop with Proposal Review and with Full on the "
+                                   "same seeds (pact_rl.demo.run_demo); --expert runs a task's scripted expert "
+                                   "instead (a rerun .rrd and a PNG contact sheet).")
+    from pact_rl.collectors.planner import PROTOCOLS as _PROTOCOLS
+    from pact_rl.envs import ACTION_MODES, CAMERAS, TASKS, VARIANTS
+
+    p.add_argument("--expert", action="store_true", help="run the task's scripted expert instead of the model")
+    p.add_argument("--task", default="transfer_cube", choices=TASKS)
+    p.add_argument("--seed", type=int, default=0, help="env seed (of the first episode; episode i: seed + i)")
     p.add_argument("--out", default="runs/demo", help="output directory (default: runs/demo)")
+    g = p.add_argument_group("the model demo (default)")
+    g.add_argument("--episodes", type=int, default=None, help="episodes per protocol (default 2)")
+    g.add_argument("--protocols", nargs="+", default=None, choices=_PROTOCOLS, help="default: pr full")
+    g.add_argument("--checkpoint", default=None, help="policy: a shipped name or a checkpoint folder "
+                                                      "(default tiny-transfer-cube)")
+    g.add_argument("--reviewer-checkpoint", default=None,
+                   help="learned reviewer folder or shipped policy name (default: the one shipped with --checkpoint)")
+    g.add_argument("--workers", type=int, default=None, help="env workers (default min(episodes, 2))")
+    g.add_argument("--max-steps", type=int, default=None, help="episode step limit (default 300)")
+    g.add_argument("--quiet", action="store_true", help="no progress bars")
+    g = p.add_argument_group("the scripted-expert demo (--expert)")
+    g.add_argument("--variant", default=None, choices=VARIANTS, help="default clean")
+    g.add_argument("--action-mode", default=None, choices=ACTION_MODES, help="default joint")
+    g.add_argument("--cameras", nargs="+", default=None, choices=CAMERAS, help="default: all")
+    g.add_argument("--image-size", type=int, default=None, help="default 96")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("experts", help="scripted-expert success table over seeds")
