@@ -373,6 +373,14 @@ def cmd_diagnose_review(args) -> int:
     reviewers = reviewer if isinstance(reviewer, dict) else {c: reviewer for c in args.conditions}
     try:
         proposals = load_proposals(args.proposals_dir)
+        first = proposals[0]
+        for r in reviewers.values():  # a reviewer that knows what it can read refuses before any review
+            check = getattr(r, "check_inputs", None)
+            if callable(check):
+                try:
+                    check(tuple(first.current), next(iter(first.current.values())).shape[-1])
+                except ValueError as e:
+                    raise SystemExit(f"diagnose-review: {e} (the proposals in {args.proposals_dir})") from None
         result = diagnose_review(proposals, reviewer, tuple(args.conditions), deadline_s=args.deadline_s)
     finally:
         for r in {id(r): r for r in reviewers.values()}.values():

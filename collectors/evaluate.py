@@ -369,6 +369,14 @@ def _build_reviewer(cfg: EvalConfig):
     if not isinstance(reviewer, Reviewer):
         raise TypeError(f"reviewer: expected a pact_rl.collectors.review.Reviewer, got "
                         f"{type(reviewer).__name__}")
+    check = getattr(reviewer, "check_inputs", None)  # a reviewer that knows what it can read says so now
+    if callable(check):
+        try:
+            check(cfg.cameras, cfg.image_size)
+        except ValueError:
+            if isinstance(cfg.reviewer, str):
+                reviewer.close()
+            raise
     return reviewer, facts if cfg.privileged is None else bool(cfg.privileged)
 
 

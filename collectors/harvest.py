@@ -21,8 +21,10 @@ Layout of ``<out>`` (``HARVEST_FORMAT``)::
     proposal_s<seed>_t<step>.npz
                            one proposal (:func:`pact_rl.collectors.diagnostics.save_proposal`);
                            ``meta["source"]``: proposer, checkpoint, env_seed, episode index,
-                           decision index, step, ``previews`` = "decoded" (the world model's
-                           forecasts) or "simulator", and the episode's success / max stage
+                           decision index, step, ``previews`` = the proposer's ``previews_source``
+                           ("decoded": the world model's forecasts; "simulator": renders of a
+                           replay; "unknown" when the proposer does not say), and the episode's
+                           success / max stage
 
 A decision is *valid* when its chunk is finite and of the right shape (the planner would execute it)
 and every camera has 16 preview frames; the decision state itself is never terminal (the loop only
@@ -203,7 +205,7 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
                 steps = [d["step"] for d in ep["decisions"]]
                 source = {"proposer": proposer if isinstance(proposer, str) else type(proposer).__name__,
                           "checkpoint": None if checkpoint is None else str(checkpoint),
-                          "previews": "decoded" if (proposer == "policy") else "simulator",
+                          "previews": getattr(inner, "previews_source", "unknown"),
                           "env_seed": ep["seed"], "episode": ep["index"], "step": meta["step"],
                           "decision": steps.index(meta["step"]) if meta["step"] in steps else None,
                           "episode_success": ep["success"], "episode_max_stage": ep["max_stage"]}
@@ -300,15 +302,13 @@ def add_harvest_parser(sub):
 
 
 def cmd_harvest(args) -> int:
-    import sys
-
     try:
         rec = harvest_proposals(out=args.out, task=args.task, proposer=args.proposer,
                                 proposer_options=dict(args.proposer_option or []), episodes=args.episodes,
                                 seed=args.seed, per_episode=args.per_episode, workers=args.workers,
                                 max_steps=args.max_steps, variant=args.variant, cameras=tuple(args.cameras),
                                 image_size=args.image_size, action_mode=args.action_mode,
-                                progress=not args.quiet, command=["pact-rl", *sys.argv[1:]])
+                                progress=not args.quiet, command=["pact-rl", *getattr(args, "argv", [])])
     except (ValueError, TypeError, FileExistsError) as e:
         raise SystemExit(f"pact-rl harvest-proposals: error: {e}") from None
     a = rec["full"]["aggregate"]

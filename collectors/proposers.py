@@ -142,6 +142,8 @@ class ScriptedNoisyProposer(TensorDictModuleBase):
         self.last_bad: list[bool] = []  # whether each element of the last call was a bad proposal
 
     # the replayer is process-local state: never pickle it (policy factories, worker processes)
+    previews_source = "simulator"  # its previews are renders of the noisy chunk replayed
+
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_replayer"] = None

@@ -159,6 +159,8 @@ class PactWAMPolicy(TensorDictSequential):
     def action_dim(self) -> int:
         return self.sampler.flow.config.action_dim
 
+    previews_source = "decoded"  # its previews are the codec's decoding of forecast latents
+
     @property
     def history_spec(self) -> tuple[tuple[str, ...], int]:
         """``(cameras, N)``: what the env's history buffer must hold (used by

@@ -150,7 +150,7 @@ class ReviewerNet(TensorDictModuleBase):
         """Frame tokens ``[B, C, 5, width]`` + the request → logits ``[B, 5]``."""
         B, C = tokens.shape[:2]
         h_idx = horizon.long() // CHECKPOINTS[0] - 1
-        if bool(((h_idx < 0) | (h_idx >= len(CHECKPOINTS))).any()):
+        if not bool(torch.isin(horizon.long(), torch.as_tensor(CHECKPOINTS, device=horizon.device)).all()):
             raise ValueError(f"horizon: expected values in {list(CHECKPOINTS)}, got {horizon.tolist()}")
         present = torch.cat([torch.ones_like(preview_mask[:, :1]), preview_mask], dim=1).bool()  # [B, 5]
         present = present[:, None].expand(B, C, SLOTS).reshape(B, C * SLOTS)
@@ -181,6 +181,9 @@ def request_tensordict(request: ReviewRequest, config: ReviewerNetConfig) -> Ten
     S = config.image_size
     frames = np.zeros((len(cams), SLOTS, 3, S, S), np.uint8)
     mask = np.zeros(len(CHECKPOINTS), bool)
+    counts = {cam: 0 if request.previews.get(cam) is None else len(request.previews[cam]) for cam in cams}
+    if len(set(counts.values())) > 1:
+        raise ValueError(f"request.previews: every camera needs the same checkpoints, got counts {counts}")
     for i, cam in enumerate(cams):
         cur = request.current[cam]
         if cur.shape != (3, S, S):
@@ -244,7 +247,7 @@ class LearnedReviewer(Reviewer):
             folder holds ``reviewer/`` (``pact_rl.pretrained``); or pass ``net`` + ``calibration``.
         net, calibration: an in-memory reviewer (training, tests).
         inputs: the input condition the reviewer was trained on (recorded in its config).
-        num_threads: torch intra-op threads for its forward pass (None: leave torch's setting).
+        num_threads: sets torch's (process-wide) intra-op threads once (None: leave torch's setting).
     """
 
     privileged = False
@@ -268,6 +271,19 @@ class LearnedReviewer(Reviewer):
         self.calibration = calibration or Calibration()
         self.inputs = inputs or "previews"
         self.num_threads = num_threads
+        if num_threads is not None:  # process-wide: set once here, not from the review threads
+            torch.set_num_threads(int(num_threads))
+
+    def check_inputs(self, cameras, image_size: int) -> None:
+        """Refuse, before any episode, an evaluation whose frames this reviewer cannot read."""
+        cams = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+        want = tuple(self.net.config.cameras)
+        if cams != want:
+            raise ValueError(f"cameras: the learned reviewer {self.checkpoint or ''} reads cameras {list(want)} "
+                             f"in this order, the evaluation reviews {list(cams)}")
+        if int(image_size) != self.net.config.image_size:
+            raise ValueError(f"image_size: the learned reviewer {self.checkpoint or ''} takes "
+                             f"{self.net.config.image_size} px frames, the evaluation renders {image_size}")
 
     def config(self) -> dict:
         return {"checkpoint": self.checkpoint, "inputs": self.inputs, "cameras": list(self.net.config.cameras),
@@ -282,8 +298,6 @@ class LearnedReviewer(Reviewer):
     def review(self, request: ReviewRequest) -> ReviewAnswer:
         if request.horizon not in CHECKPOINTS:
             raise ValueError(f"horizon: expected one of {list(CHECKPOINTS)}, got {request.horizon!r}")
-        if self.num_threads is not None:
-            torch.set_num_threads(self.num_threads)
         return answer_from_logits(self.logits(request), request.horizon, self.calibration)
 
     def review_cancellable(self, request: ReviewRequest, token: CancelToken) -> ReviewAnswer:

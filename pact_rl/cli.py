@@ -633,6 +633,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, as records keep it
     if getattr(args, "forward_argv", False):  # pact-rl train-*: the recipe parses its own arguments
         args.recipe_argv = extra
     elif extra:

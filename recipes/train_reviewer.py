@@ -19,7 +19,10 @@ and read at the four h. Augmentation: one random shift of up to ``train.shift`` 
 
 Calibration on val (``pact_rl.modules.learned_reviewer.Calibration``): the temperature minimising the
 val NLL; ``approve_threshold`` minimising FA + FR of the reviewer and the PR controller together on the
-val proposals (the diagnostics' definition: every prefix counts once, k from ``select_prefix``);
+val proposals (the diagnostics' definition: every prefix counts once, k from ``select_prefix``)
+among the thresholds that keep val FR ≤ ``calibration.max_fr`` (a false rejection costs a resample
+and four abort the episode, so a reviewer that cannot tell failures apart degrades to approving,
+i.e. to the w/o-PR protocol, rather than to vetoing);
 ``reject_threshold`` the lowest failure probability whose rejections were right at least
 ``calibration.reject_precision`` of the time on val (1.0 when none: then every non-approval is U).
 
@@ -28,6 +31,7 @@ best-epoch checkpoint, ``<out>/metrics.jsonl`` and ``<out>/summary.json``.
 
     python recipes/train_reviewer.py --proposals runs/pr/harvest_train --out runs/pr/reviewer_previews \\
         [--inputs previews|current_only|copied_current] [--set optim.epochs=20 ...]
+    python recipes/train_reviewer.py --recalibrate runs/pr/reviewer_previews [--max-fr 0.1]
 """
 
 from __future__ import annotations
@@ -91,6 +95,8 @@ class TrainSection:
 @dataclass
 class CalibrationSection:
     reject_precision: float = 0.8
+    max_fr: float = 0.1                  # approve_threshold keeps val FR at or below this (a false
+                                         # rejection costs a resample, four of them abort the episode)
 
 
 @dataclass
@@ -313,19 +319,23 @@ def fit_temperature(logits: torch.Tensor, targets: torch.Tensor) -> float:
     return best_t
 
 
-def calibrate(logits: torch.Tensor, targets: torch.Tensor, failed: torch.Tensor, reject_precision: float):
+def calibrate(logits: torch.Tensor, targets: torch.Tensor, failed: torch.Tensor, reject_precision: float,
+              max_fr: float = 1.0):
     """The :class:`Calibration` chosen on val (see the module docstring)."""
     from pact_rl.modules.learned_reviewer import OK_CLASS, Calibration
 
     t = fit_temperature(logits, targets)
     p_ok = torch.softmax(logits / t, dim=-1)[..., OK_CLASS]
     best = None
-    for tau in np.linspace(0.02, 0.98, 49):
+    grid = np.unique(np.concatenate([np.linspace(0.0, 1.0, 101), p_ok.reshape(-1).numpy()]))
+    for tau in grid:  # every distinct threshold the val probabilities allow
         r = controller_rates(logits, failed, Calibration(t, float(tau), 0.5))
+        if (r["FR"] or 0.0) > max_fr + 1e-12:
+            continue
         score = (r["FA"] or 0.0) + (r["FR"] or 0.0)
         if best is None or score < best[0] - 1e-12:
             best = (score, float(tau), r)
-    tau_a = best[1]
+    tau_a = best[1] if best is not None else 0.0  # tau = 0 approves everything (FR = 0) 
     p_fail, fail = (1 - p_ok).reshape(-1), failed.reshape(-1)
     tau_r = 1.0
     below = p_ok.reshape(-1) < tau_a  # the requests that are not approved
@@ -348,8 +358,10 @@ def main(cfg: TrainReviewerConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    probe = make_net(cfg, ("top",), 96).config
-    data = load_proposal_set(cfg.data.proposals, probe.vocab, probe.max_words)
+    from pact_rl.modules.learned_reviewer import ReviewerNetConfig
+
+    words = {f.name: f.default for f in dataclasses.fields(ReviewerNetConfig)}
+    data = load_proposal_set(cfg.data.proposals, words["vocab"], words["max_words"])
     image_size = int(data.frames.shape[-1])
     train, val = split_by_episode(data, cfg.data.val_fraction, cfg.data.split_seed)
     if len(train) == 0 or len(val) == 0:
@@ -405,7 +417,7 @@ def main(cfg: TrainReviewerConfig) -> dict:
             break
     net.load_state_dict(best[1])
     vl = all_logits(net, val, cfg.inputs)
-    cal = calibrate(vl, val.targets, val.failed, cfg.calibration.reject_precision)
+    cal = calibrate(vl, val.targets, val.failed, cfg.calibration.reject_precision, cfg.calibration.max_fr)
     record = {"train_config": config_to_dict(cfg), "best_epoch": best[2], "best_val_loss": best[0],
               "train_proposals": len(train), "val_proposals": len(val),
               "train_episodes": sorted(int(e) for e in np.unique(train.episodes)),
@@ -423,7 +435,49 @@ def main(cfg: TrainReviewerConfig) -> dict:
     return summary
 
 
+def recalibrate(run_dir, proposals: str | None = None, *, reject_precision: float | None = None,
+                max_fr: float | None = None) -> dict:
+    """Choose the calibration of a trained reviewer (``<run_dir>/reviewer``) again on its val
+    episodes (from ``<run_dir>/summary.json``), e.g. after the calibration rule changed; rewrites
+    ``reviewer.json`` and ``summary.json``. The weights are not touched."""
+    from pact_rl.modules.learned_reviewer import load_reviewer, save_reviewer
+
+    run = Path(run_dir)
+    summary = json.loads((run / "summary.json").read_text())
+    cfg = config_from_dict(summary["train_config"])
+    if reject_precision is not None:
+        cfg.calibration.reject_precision = reject_precision
+    if max_fr is not None:
+        cfg.calibration.max_fr = max_fr
+    net, _, meta = load_reviewer(run / "reviewer")
+    data = load_proposal_set(proposals or cfg.data.proposals, net.config.vocab, net.config.max_words)
+    val_eps = set(summary["val_episodes"])
+    val = data.subset([i for i, e in enumerate(data.episodes.tolist()) if e in val_eps])
+    cal = calibrate(all_logits(net, val, meta["inputs"]), val.targets, val.failed,
+                    cfg.calibration.reject_precision, cfg.calibration.max_fr)
+    record = dict(meta.get("record", {}), train_config=config_to_dict(cfg))
+    save_reviewer(run / "reviewer", net, cal, inputs=meta["inputs"], record=record)
+    summary.update(calibration=dataclasses.asdict(cal), train_config=config_to_dict(cfg))
+    (run / "summary.json").write_text(json.dumps(summary, indent=2))
+    fo = cal.fitted_on
+    print(f"{run}: T={cal.temperature:.2f} approve>={cal.approve_threshold:.3f} reject>={cal.reject_threshold:.2f}; "
+          f"val FA {fo['FA']} FR {fo['FR']} mean k {fo['mean_k']}")
+    return summary
+
+
 def cli(argv=None) -> dict:
+    if argv is None:
+        import sys
+
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--recalibrate":  # train_reviewer.py --recalibrate RUN_DIR [--set calibration.max_fr=X]
+        p = argparse.ArgumentParser(prog="train_reviewer.py --recalibrate")
+        p.add_argument("--recalibrate", required=True, metavar="RUN_DIR")
+        p.add_argument("--proposals", default=None)
+        p.add_argument("--reject-precision", type=float, default=None)
+        p.add_argument("--max-fr", type=float, default=None)
+        a = p.parse_args(argv)
+        return recalibrate(a.recalibrate, a.proposals, reject_precision=a.reject_precision, max_fr=a.max_fr)
     return main(parse_config(argv))
 
 

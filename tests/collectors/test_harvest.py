@@ -116,8 +116,6 @@ def test_per_episode_one_keeps_one_decision_per_episode(harvested_one):
     assert "h= 4: qualified (A)" in printed
 
 
-@pytest.mark.xfail(reason="cmd_harvest records ['pact-rl', *sys.argv[1:]], the process's argv, not the argv "
-                          "given to pact_rl.cli.main(argv)", strict=False)
 def test_cli_records_its_own_command_line(harvested_one):
     out, _ = harvested_one
     rec = json.loads((out / "harvest.json").read_text())

@@ -77,8 +77,6 @@ def test_net_output_shape_and_masking():
             net.read(tokens, td_in["preview_mask"], torch.tensor([4, 8, bad, 16]), td_in["instruction"])
 
 
-@pytest.mark.xfail(reason="ReviewerNet.read checks only horizon // 4 - 1 in range, so h = 6 (or 5, 7, 17..19) "
-                          "passes as a checkpoint", strict=False)
 def test_net_refuses_a_horizon_between_checkpoints():
     net = small_net()
     tokens = torch.zeros(1, 1, 5, net.config.width)
@@ -374,9 +372,6 @@ def test_evaluate_pr_with_a_learned_reviewer_checkpoint(tmp_path):
     assert info["aggregate"]["technical_faults"] == 0 and ep["steps"] == 16
 
 
-@pytest.mark.xfail(reason="evaluate does not check a learned reviewer's cameras / image size against the env: a "
-                          "32-px reviewer on 48-px frames faults every review, and each episode ends as an "
-                          "'exception' at step 0 instead of the run being refused", strict=False)
 def test_evaluate_refuses_a_learned_reviewer_for_another_image_size(tmp_path):
     from pact_rl.collectors.evaluate import evaluate
 
@@ -501,9 +496,6 @@ def test_train_reviewer_refuses_a_set_without_a_val_episode(tr, tmp_path):
         tr.cli(["--out", str(tmp_path / "run")])  # --proposals is required
 
 
-@pytest.mark.xfail(reason="train_reviewer.main builds a probe net at image_size 96 (make_net(cfg, ('top',), 96)) "
-                          "to read vocab/max_words, so 6+ stride-2 convs (96 % 64 != 0) are refused even when the "
-                          "data's frames (64 px) fit them", raises=ValueError, strict=False)
 def test_train_reviewer_net_fits_the_data_image_size_not_96(tr, tmp_path):
     _proposal_dir(tmp_path / "props", n=4, size=64)
     tr.cli(["--proposals", str(tmp_path / "props"), "--out", str(tmp_path / "run"), "--epochs", "1",
