@@ -32,6 +32,7 @@ best-epoch checkpoint, ``<out>/metrics.jsonl`` and ``<out>/summary.json``.
     python recipes/train_reviewer.py --proposals runs/pr/harvest_train --out runs/pr/reviewer_previews \\
         [--inputs previews|current_only|copied_current] [--set optim.epochs=20 ...]
     python recipes/train_reviewer.py --recalibrate runs/pr/reviewer_previews [--max-fr 0.1]
+    python recipes/train_reviewer.py --score runs/pr/reviewer_previews/reviewer --proposals runs/pr/harvest_heldout
 """
 
 from __future__ import annotations
@@ -465,6 +466,48 @@ def recalibrate(run_dir, proposals: str | None = None, *, reject_precision: floa
     return summary
 
 
+def auc(failed: np.ndarray, score: np.ndarray) -> float | None:
+    """The probability that a failed prefix scores above a qualified one (ties count half): 0.5 is a
+    reviewer that cannot tell them apart, whatever its threshold."""
+    failed, score = np.asarray(failed, bool), np.asarray(score, float)
+    pos, neg = score[failed], score[~failed]
+    if not len(pos) or not len(neg):
+        return None
+    order = np.argsort(np.concatenate([pos, neg]), kind="mergesort")
+    ranks = np.empty(len(order))
+    allv = np.concatenate([pos, neg])[order]
+    i = 0
+    while i < len(allv):  # average ranks over ties
+        j = i
+        while j + 1 < len(allv) and allv[j + 1] == allv[i]:
+            j += 1
+        ranks[order[i:j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+def score(reviewer_dir, proposals: str, out: str | None = None) -> dict:
+    """Threshold-free separation of a trained reviewer on saved proposals: per h, the AUC of its
+    calibrated failure probability ``1 − p_ok`` between failed and qualified prefixes, with the
+    counts. Writes ``out`` (JSON) when given."""
+    from pact_rl.modules.learned_reviewer import OK_CLASS, load_reviewer
+
+    net, cal, meta = load_reviewer(reviewer_dir)
+    data = load_proposal_set(proposals, net.config.vocab, net.config.max_words)
+    p_fail = 1 - torch.softmax(all_logits(net, data, meta["inputs"]) / cal.temperature, dim=-1)[..., OK_CLASS]
+    result = {"reviewer": str(reviewer_dir), "inputs": meta["inputs"], "proposals": len(data), "per_h": {}}
+    for j, h in enumerate(CHECKPOINTS):
+        f = data.failed[:, j].numpy()
+        result["per_h"][str(h)] = {"auc": auc(f, p_fail[:, j].numpy()), "failed": int(f.sum()),
+                                   "qualified": int((~f).sum())}
+    print(f"{reviewer_dir} ({meta['inputs']}) on {proposals}: " + ", ".join(
+        f"h={h}: AUC {r['auc'] if r['auc'] is None else round(r['auc'], 3)} ({r['failed']} failed)"
+        for h, r in result["per_h"].items()))
+    if out:
+        Path(out).write_text(json.dumps(result, indent=2))
+    return result
+
+
 def cli(argv=None) -> dict:
     if argv is None:
         import sys
@@ -478,6 +521,13 @@ def cli(argv=None) -> dict:
         p.add_argument("--max-fr", type=float, default=None)
         a = p.parse_args(argv)
         return recalibrate(a.recalibrate, a.proposals, reject_precision=a.reject_precision, max_fr=a.max_fr)
+    if argv and argv[0] == "--score":  # train_reviewer.py --score REVIEWER_DIR --proposals DIR [--json F]
+        p = argparse.ArgumentParser(prog="train_reviewer.py --score")
+        p.add_argument("--score", required=True, metavar="REVIEWER_DIR")
+        p.add_argument("--proposals", required=True)
+        p.add_argument("--json", default=None)
+        a = p.parse_args(argv)
+        return score(a.score, a.proposals, a.json)
     return main(parse_config(argv))
 
 

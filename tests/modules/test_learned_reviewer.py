@@ -551,3 +551,21 @@ def test_train_reviewer_learns_labels_that_the_previews_determine(tr, tmp_path):
     assert res["previews"]["FA"] + res["previews"]["FR"] <= 0.3, res["previews"]
     # without the previews the same reviewer cannot tell: the information is in the previews
     assert res["current_only"]["FA"] + res["current_only"]["FR"] >= 0.6, res["current_only"]
+
+
+def test_auc_and_score(tr, expert_set, tmp_path):
+    assert tr.auc([1, 1, 0, 0], [0.9, 0.8, 0.1, 0.2]) == 1.0
+    assert tr.auc([1, 0, 1, 0], [0.5, 0.5, 0.5, 0.5]) == 0.5
+    assert tr.auc([1, 0], [0.0, 1.0]) == 0.0 and tr.auc([0, 0], [0.1, 0.2]) is None
+    tr.cli(["--proposals", str(expert_set), "--out", str(tmp_path / "run"), "--epochs", "1", *TINY_TRAIN])
+    res = tr.cli(["--score", str(tmp_path / "run" / "reviewer"), "--proposals", str(expert_set),
+                  "--json", str(tmp_path / "auc.json")])
+    assert set(res["per_h"]) == {"4", "8", "12", "16"} and res["proposals"] == 24
+    assert json.loads((tmp_path / "auc.json").read_text()) == res
+    # recalibration rewrites the calibration only, within the FR cap
+    before = LearnedReviewer(tmp_path / "run" / "reviewer")
+    summary = tr.cli(["--recalibrate", str(tmp_path / "run"), "--max-fr", "0.0"])
+    after = LearnedReviewer(tmp_path / "run" / "reviewer")
+    assert summary["calibration"]["fitted_on"]["FR"] in (0.0, None)
+    for (k, a), b in zip(before.net.state_dict().items(), after.net.state_dict().values()):
+        assert torch.equal(a, b), k
