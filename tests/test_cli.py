@@ -45,7 +45,7 @@ def test_experts_rejects_unknown_task(capsys):
 
 
 def test_demo_writes_recording_and_contact_sheet(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--image-size", "32", "--cameras", "top"]) == 0
+    assert main(["demo", "--expert", "--out", str(tmp_path), "--image-size", "32", "--cameras", "top"]) == 0
     out = capsys.readouterr().out
     rrd = tmp_path / "transfer_cube_clean_joint_seed0.rrd"
     png = tmp_path / "transfer_cube_clean_joint_seed0.png"

@@ -2,10 +2,8 @@
 and flags, JSON fields, TensorDict keys) is importable and usable exactly as the issue writes it.
 
 One test per area; each name below is quoted from an issue text (``issues show N``), by issue.
-Names promised by issues still open and not yet implemented are listed in the closing note of
-issue 11, not here: ``pact-rl train-codec`` / ``train-wam`` / ``train-reviewer`` /
-``harvest-proposals``, ``pact-rl demo --expert``, ``--reviewer learned``, ``LearnedReviewer``,
-``recipes/train_reviewer.py``.
+Issues 13 and 14 (harvest-proposals, LearnedReviewer, the learned reviewer's CLI names, the demo,
+train-* subcommands) are at the end.
 """
 
 import importlib
@@ -285,3 +283,30 @@ def test_issue12_names():
 
     a = vars(build_parser().parse_args(["pretrained", "list"]))
     assert a["command"] == "pretrained"
+
+
+# --------------------------------------------------------------------------- issues 13 and 14
+def test_issue13_and_14_names():
+    import pact_rl.collectors as collectors
+    import pact_rl.modules as modules
+    import pact_rl.pretrained as pretrained
+    from pact_rl.cli import build_parser
+    from pact_rl.collectors.evaluate import REVIEWERS
+
+    _names(collectors, ["harvest_proposals", "HarvestingProposer"])
+    _names(modules, ["LearnedReviewer", "ReviewerNet", "ReviewerNetConfig", "save_reviewer", "load_reviewer"])
+    _names(pretrained, ["reviewer", "has_reviewer"])
+    assert "learned" in REVIEWERS and pretrained.has_reviewer("tiny-transfer-cube")
+    assert (ROOT / "recipes" / "train_reviewer.py").is_file() and (ROOT / "recipes" / "pr_table.py").is_file()
+    help_text = build_parser().format_help()
+    for sub in ("harvest-proposals", "train-codec", "train-wam", "train-reviewer"):
+        assert sub in help_text, sub
+    a = _parse(["harvest-proposals", "--proposer", "policy", "--proposer-option", "checkpoint=tiny-transfer-cube",
+                "--episodes", "5", "--out", "DIR"])
+    assert (a["proposer"], a["proposer_option"], a["episodes"], a["out"]) == \
+        ("policy", [("checkpoint", "tiny-transfer-cube")], 5, "DIR")
+    a = _parse(["evaluate", "--protocol", "pr", "--reviewer", "learned", "--reviewer-option", "checkpoint=C",
+                "--out", "o"])
+    assert (a["reviewer"], a["reviewer_option"]) == ("learned", [("checkpoint", "C")])
+    assert _parse(["diagnose-review", "D", "--reviewer", "learned"])["reviewer"] == "learned"
+    assert _parse(["demo", "--expert"])["expert"] is True
