@@ -12,6 +12,14 @@ dataset's ``meta/pact_rl.json`` is readable), the commit and command of the run 
 and a summary of each evaluation (``--eval-info``). ``--check-bf16`` prints, and records, how far
 bf16-rounded weights move the actions on a fixed noise; whether that is "nothing" is the caller's
 call, made with ``--bf16``.
+
+An already shipped folder is updated in place (no re-export, the weights untouched) with
+``--update NAME``: ``--eval-info`` summaries are appended to its ``record.json`` (an entry from the
+same source file is replaced) and ``--reviewer DIR`` copies a ``recipes/train_reviewer.py`` reviewer
+(``reviewer.json`` + ``reviewer.safetensors``) into ``<name>/reviewer/``, within the size limit::
+
+    python recipes/export_pretrained.py --update tiny-transfer-cube --reviewer runs/pr/reviewer_previews/reviewer \
+        --eval-info runs/pr/table/pr_learned/eval_info.json --eval-info runs/pr/table/fixed12/eval_info.json
 """
 
 from __future__ import annotations
@@ -64,7 +72,10 @@ def build_record(policy_meta: dict, run_json: dict | None, eval_infos: list[tupl
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, help="runs/.../checkpoints/step-X (or its policy/ folder)")
+    p.add_argument("--checkpoint", help="runs/.../checkpoints/step-X (or its policy/ folder)")
+    p.add_argument("--update", metavar="NAME", default=None,
+                   help="update the shipped NAME in place: append --eval-info summaries, copy --reviewer")
+    p.add_argument("--reviewer", default=None, help="--update: a train_reviewer reviewer/ folder to ship with NAME")
     p.add_argument("--name", default="tiny-transfer-cube", help="the shipped name (default: tiny-transfer-cube)")
     p.add_argument("--out-root", default=str(pretrained.PACKAGE_DIR),
                    help=f"registry directory (default: the package's, {pretrained.PACKAGE_DIR})")
@@ -78,11 +89,49 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--check-batch", type=int, default=4, help="--check-bf16 decisions (default 4)")
     p.add_argument("--max-mb", type=float, default=pretrained.MAX_BYTES / 1e6, help="size limit in MB (1e6 bytes)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing <out-root>/<name>")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if a.update is None and a.checkpoint is None:
+        p.error("--checkpoint is required (or --update NAME to update a shipped folder)")
+    return a
+
+
+def update(args) -> Path:
+    """``--update NAME``: evaluations appended to record.json, a reviewer copied in; weights untouched."""
+    import shutil
+
+    folder = pretrained.path(args.update, root=args.out_root)
+    record_file = folder / "record.json"
+    record = json.loads(record_file.read_text())
+    evals = [e for e in (record.get("evaluation") or [])]
+    for f in args.eval_info:
+        src = str(Path(f).resolve())
+        entry = evaluation_summary(json.loads(Path(f).read_text()), src)
+        evals = [e for e in evals if e.get("source") != src] + [entry]
+    record["evaluation"] = evals or None
+    if args.reviewer:
+        from pact_rl.modules.learned_reviewer import load_reviewer
+
+        src = Path(args.reviewer)
+        load_reviewer(src)  # refuse anything that is not a loadable reviewer
+        dst = folder / "reviewer"
+        dst.mkdir(exist_ok=True)
+        for name in ("reviewer.json", "reviewer.safetensors"):
+            shutil.copyfile(src / name, dst / name)
+    size = pretrained.check_files(folder)
+    if size > args.max_mb * 1e6:
+        raise SystemExit(f"--update: {folder} is {size / 1e6:.1f} MB, over --max-mb {args.max_mb:g}")
+    tmp = record_file.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    tmp.replace(record_file)
+    print(f"updated {folder} ({size / 1e6:.2f} MB): {len(evals)} evaluations"
+          + (f", reviewer from {args.reviewer}" if args.reviewer else ""))
+    return folder
 
 
 def main(argv=None) -> Path:
     args = parse_args(argv)
+    if args.update is not None:
+        return update(args)
     src = policy_dir(args.checkpoint)
     meta = json.loads((src / "policy.json").read_text())
     run_json = Path(args.run_json) if args.run_json else None

@@ -250,3 +250,35 @@ def test_shipped_tiny_transfer_cube_loads_and_acts():
     assert norm.normalize(chunk).abs().max() < 50
     env.close()
     assert isinstance(td, TensorDict)
+
+
+def test_update_appends_evaluations_and_ships_a_reviewer(ckpt, tmp_path):
+    import shutil
+
+    from pact_rl.modules.learned_reviewer import Calibration, ReviewerNet, ReviewerNetConfig, save_reviewer
+    from tests.recipe_loader import load_recipe
+
+    ep = load_recipe("export_pretrained")
+    root = tmp_path / "registry"
+    pretrained.export_pretrained(ckpt, NAME, root, record={"evaluation": None}, bf16=False)
+    weights = {f.name: f.read_bytes() for f in (root / NAME).glob("*.safetensors")}
+    rev = save_reviewer(tmp_path / "rev", ReviewerNet(ReviewerNetConfig(image_size=32, channels=(8, 16), width=32)),
+                        Calibration(approve_threshold=0.3), inputs="previews")
+    info = {"config": {"task": "transfer_cube", "protocol": "pr"}, "seeds": [0, 1], "privileged": False,
+            "reviewer": {"name": "learned", "class": "LearnedReviewer"},
+            "aggregate": {"episodes": 2, "successes": 1, "success_rate": 0.5, "wilson_95": [0.1, 0.9]}}
+    (tmp_path / "eval_info.json").write_text(json.dumps(info))
+    for _ in range(2):  # the same source twice: one entry
+        ep.main(["--update", NAME, "--out-root", str(root), "--eval-info", str(tmp_path / "eval_info.json"),
+                 "--reviewer", str(rev)])
+    record = pretrained.info(NAME, root=root)
+    assert len(record["evaluation"]) == 1 and record["evaluation"][0]["successes"] == 1
+    assert record["evaluation"][0]["reviewer"] == "learned"
+    assert pretrained.has_reviewer(NAME, root=root)
+    assert pretrained.reviewer(NAME, root=root).calibration.approve_threshold == 0.3
+    assert {f.name: f.read_bytes() for f in (root / NAME).glob("*.safetensors")} == weights
+    shutil.rmtree(tmp_path / "rev")
+    (tmp_path / "rev").mkdir()
+    with pytest.raises(FileNotFoundError):  # not a reviewer: nothing copied, the record unchanged
+        ep.main(["--update", NAME, "--out-root", str(root), "--reviewer", str(tmp_path / "rev")])
+    assert pretrained.info(NAME, root=root) == record
