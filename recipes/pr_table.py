@@ -147,7 +147,23 @@ def table_row(name: str, label: str, info: dict) -> dict:
             "technical_faults": a["technical_faults"],
             "proposal_latency_s": {"p50": lat["proposal"]["p50"], "p90": lat["proposal"]["p90"]},
             "review_latency_s": {"p50": lat["review"]["p50"], "p90": lat["review"]["p90"]},
+            "veto_reasons_of_aborts": veto_reasons(info),
             "wall_s": info.get("wall_s"), "seeds": [info["seeds"][0], info["seeds"][-1]]}
+
+
+def veto_reasons(info: dict) -> dict:
+    """For the episodes ended as retry-exhausted: how often each criterion (the reason's text before
+    its first ':', e.g. "no progress", "drop") vetoed at 4 among the last decision's proposals."""
+    from collections import Counter
+
+    reasons = Counter()
+    for e in info["episodes"]:
+        if e.get("termination") == "retry_exhausted" and e["decisions"]:
+            for a in e["decisions"][-1].get("attempts", []):
+                r = a["reasons"].get("4") or a["reasons"].get(4)
+                if r:
+                    reasons[r.split(":")[0]] += 1
+    return dict(reasons.most_common())
 
 
 def _f(v, fmt):

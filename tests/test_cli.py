@@ -42,13 +42,3 @@ def test_experts_rejects_unknown_task(capsys):
     with pytest.raises(SystemExit):
         main(["experts", "--task", "nope"])
     assert "transfer_cube" in capsys.readouterr().err
-
-
-def test_demo_writes_recording_and_contact_sheet(tmp_path, capsys):
-    assert main(["demo", "--expert", "--out", str(tmp_path), "--image-size", "32", "--cameras", "top"]) == 0
-    out = capsys.readouterr().out
-    rrd = tmp_path / "transfer_cube_clean_joint_seed0.rrd"
-    png = tmp_path / "transfer_cube_clean_joint_seed0.png"
-    assert rrd.stat().st_size > 0 and png.stat().st_size > 0
-    assert str(rrd.resolve()) in out and str(png.resolve()) in out
-    assert "success=True" in out

@@ -1,6 +1,5 @@
 """``pact-rl demo``: the model demo (``pact_rl.demo``) and the scripted-expert demo behind ``--expert``."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,7 +7,6 @@ from PIL import Image
 
 from pact_rl.cli import main
 
-STAND_IN = Path(__file__).resolve().parents[1] / "runs" / "pr" / "reviewer_dev" / "reviewer"
 
 
 def test_expert_demo_writes_recording_and_contact_sheet(tmp_path, capsys):
@@ -57,13 +55,8 @@ def test_table_and_plot(tmp_path):
 
 def test_model_demo_end_to_end(tmp_path, capsys):
     """One short episode per protocol: the outputs the README describes, and the printed table."""
-    from pact_rl import pretrained
-
-    reviewer = "tiny-transfer-cube" if pretrained.has_reviewer("tiny-transfer-cube") else str(STAND_IN)
-    if not Path(reviewer).exists() and reviewer != "tiny-transfer-cube":
-        pytest.skip("no learned reviewer here (shipped or stand-in)")
     assert main(["demo", "--episodes", "1", "--max-steps", "16", "--out", str(tmp_path),
-                 "--reviewer-checkpoint", reviewer, "--quiet"]) == 0
+                 "--reviewer-checkpoint", "tiny-transfer-cube", "--quiet"]) == 0
     out = capsys.readouterr().out
     for protocol in ("pr", "full"):
         assert (tmp_path / protocol / "eval_info.json").is_file()

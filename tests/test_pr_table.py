@@ -34,7 +34,7 @@ def test_pr_table_rows_columns_and_reuse(tmp_path, reviewer_dir):
         assert r["episodes"] == 2 and 0 <= r["success_rate"] <= 1
         assert r["wilson_95"][0] <= r["success_rate"] <= r["wilson_95"][1]
         for k in ("mean_approved_horizon", "proposals_per_decision", "retry_exhausted", "exception_terminations",
-                  "proposal_latency_s", "review_latency_s"):
+                  "proposal_latency_s", "review_latency_s", "veto_reasons_of_aborts"):
             assert k in r
     assert rows["full"]["mean_approved_horizon"] == 16 and rows["full"]["reviewer"] is None
     # the always-approving learned reviewer: every decision executes 16 steps on one proposal

@@ -5,8 +5,7 @@ Run on purpose, after a deliberate behaviour change (model, sampler, controller,
     MUJOCO_GL=egl .venv/bin/python -m tests.regression.record [--reviewer-checkpoint PATH|NAME]
     MUJOCO_GL=egl .venv/bin/python -m tests.regression.record --measure   # justify ACTION_ATOL
 
-Default reviewer: the one shipped with ``tiny-transfer-cube`` when it is there, else the stand-in
-``runs/pr/reviewer_dev/reviewer``. ``--measure`` writes nothing: it runs every seed and protocol
+Default reviewer: the one shipped with ``tiny-transfer-cube``. ``--measure`` writes nothing: it runs every seed and protocol
 again and prints the largest action differences that ``ACTION_ATOL`` rests on — the same run twice,
 2 torch threads instead of 1 (another kernel path), in fp32 and bf16, bf16 vs fp32 closed loop and
 on the first observation (open loop), and one sampler step fewer (a real change).
@@ -29,7 +28,7 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m tests.regression.record", description=__doc__.split("\n\n")[0])
     p.add_argument("--reviewer-checkpoint", default=None,
-                   help="reviewer folder or shipped policy name (default: shipped, else the stand-in)")
+                   help="reviewer folder or shipped policy name (default: the one shipped with tiny-transfer-cube)")
     p.add_argument("--out", default=str(S.RECORD), help=f"record file (default: {S.RECORD})")
     p.add_argument("--measure", action="store_true", help="print run-to-run and bf16/fp32 differences; write nothing")
     args = p.parse_args(argv)

@@ -19,9 +19,8 @@ Re-record on purpose (a deliberate change of model, sampler, controller, env or 
     MUJOCO_GL=egl .venv/bin/python -m tests.regression.record --reviewer-checkpoint PATH   # another reviewer
     MUJOCO_GL=egl .venv/bin/python -m tests.regression.record --measure   # run-to-run and bf16/fp32 diffs
 
-The default reviewer is the one shipped in ``pact_rl/pretrained/tiny-transfer-cube/reviewer/`` when
-it is there, else the stand-in ``runs/pr/reviewer_dev/reviewer``; the record names the reviewer it
-was made with (and its weights digest), and the test runs that one.
+The default reviewer is the one shipped in ``pact_rl/pretrained/tiny-transfer-cube/reviewer/``; the
+record names the reviewer it was made with (and its weights digest), and the test runs that one.
 """
 
 from __future__ import annotations
@@ -37,7 +36,6 @@ RECORD = Path(__file__).with_name("shipped_record.json")
 RECORD_FORMAT = "pact_rl.regression/1"
 RERECORD = "MUJOCO_GL=egl .venv/bin/python -m tests.regression.record"
 POLICY = "tiny-transfer-cube"
-STAND_IN = ROOT / "runs" / "pr" / "reviewer_dev" / "reviewer"
 TASK = "transfer_cube"
 CAMERAS = ("top",)
 IMAGE_SIZE = 96
@@ -74,10 +72,8 @@ def deterministic() -> None:
 
 
 def default_reviewer() -> str:
-    """The shipped reviewer of :data:`POLICY` when it is there, else the stand-in folder."""
-    from pact_rl import pretrained
-
-    return POLICY if pretrained.has_reviewer(POLICY) else str(STAND_IN)
+    """The reviewer shipped with :data:`POLICY`."""
+    return POLICY
 
 
 def reviewer_label(checkpoint: str) -> str:

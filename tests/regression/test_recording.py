@@ -1,7 +1,7 @@
 """What an evaluation recording holds, read back with rerun's reader (``rerun.chunk.RrdReader``).
 
 One short PR episode of the shipped policy (``tiny-transfer-cube``, bf16) with its learned reviewer
-(the shipped one; the stand-in ``runs/pr/reviewer_dev/reviewer`` where none is shipped) is evaluated with
+(the one shipped with it) is evaluated with
 ``record=True``; its ``.rrd`` must hold the camera stream at every step, for every decision the
 previews of the settled proposal under ``forecast/<cam>`` at step + 4/8/12/16 (the same images as
 ``review/attempt<i>/h<h>/<cam>`` at the decision step), every proposal's checkpoint previews, the
@@ -14,7 +14,6 @@ resample goes to the learned reviewer.
 
 import re
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -82,8 +81,6 @@ def episode(tmp_path_factory):
     from pact_rl.collectors.evaluate import evaluate
 
     checkpoint = S.default_reviewer()
-    if not Path(checkpoint).exists() and checkpoint != S.POLICY:
-        pytest.skip(f"no learned reviewer here (neither {S.POLICY}'s reviewer/ nor the stand-in {checkpoint})")
     S.deterministic()
     out = tmp_path_factory.mktemp("rec")
     info = evaluate(task=S.TASK, protocol="pr", proposer="policy",
