@@ -277,9 +277,8 @@ def relabel_proposals(out, labeller=None) -> dict:
 # -------------------------------------------------------------------------------------- the CLI
 def add_harvest_parser(sub):
     """Register ``harvest-proposals`` on an ``argparse`` subparsers object."""
-    from pact_rl.cli import _env_args, _option
+    from pact_rl.cli import _env_args, _option, run_args
     from pact_rl.collectors.proposers import PROPOSERS
-    from pact_rl.envs import CAMERAS
 
     p = sub.add_parser("harvest-proposals", help="run w/o-PR episodes and save random decisions with decoded "
                                                  "previews and replay labels (the review diagnostic set)")
@@ -288,15 +287,10 @@ def add_harvest_parser(sub):
     p.add_argument("--proposer-option", type=_option, action="append", metavar="KEY=VALUE",
                    help="proposer factory argument (JSON value), repeatable; policy: checkpoint=PATH or a "
                         "shipped name, bf16=true")
-    p.add_argument("--episodes", type=int, default=10)
+    run_args(p, max_steps=300)
     p.add_argument("--per-episode", type=int, default=1,
                    help="random decisions kept per episode (the paper: 1); 0 keeps every decision")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--cameras", nargs="+", default=["top"], choices=CAMERAS)
-    p.add_argument("--image-size", type=int, default=96)
-    p.add_argument("--max-steps", type=int, default=300)
     p.add_argument("--out", required=True, help="output folder (proposal_*.npz, harvest.json, full/)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_harvest)
     return p
 

@@ -53,6 +53,19 @@ def _env_args(p: argparse.ArgumentParser, *, cameras: bool = True) -> None:
         p.add_argument("--image-size", type=int, default=96)
 
 
+def run_args(p: argparse.ArgumentParser, *, max_steps: int) -> None:
+    """The episode-run flags ``evaluate`` and ``harvest-proposals`` share (``--quiet`` included;
+    ``--out`` is each command's own)."""
+    from pact_rl.envs import CAMERAS
+
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--cameras", nargs="+", default=["top"], choices=CAMERAS)
+    p.add_argument("--image-size", type=int, default=96)
+    p.add_argument("--max-steps", type=int, default=max_steps)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def cmd_demo(args) -> int:
     """``pact-rl demo``: the shipped model under PR and Full (``pact_rl.demo.run_demo``);
     ``--expert``: one scripted-expert episode, its ``.rrd`` and contact sheet. Each mode's own
@@ -588,14 +601,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-resamples", type=int, default=3)
     p.add_argument("--deadline-s", type=float, default=30.0,
                    help="deadline of each review request, from when it starts (seconds)")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--cameras", nargs="+", default=["top"], choices=CAMERAS)
-    p.add_argument("--image-size", type=int, default=96)
-    p.add_argument("--max-steps", type=int, default=400)
+    run_args(p, max_steps=400)
     p.add_argument("--out", required=True, help="output directory (eval_info.json, recordings/)")
     p.add_argument("--record", action="store_true", help="a rerun .rrd per episode")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("pretrained", help="shipped policy checkpoints (load by name: pact_rl.pretrained.load)")

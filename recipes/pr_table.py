@@ -34,13 +34,14 @@ DEFAULT = {
              "instructions": "train", "progress": True},
     "proposer": {"name": "policy", "options": {"checkpoint": "tiny-transfer-cube", "bf16": True}},
     "rows": {
-        "full": {"label": "w/o PR (Full)", "protocol": "full"},
-        "fixed12": {"label": "Fixed-12", "protocol": "fixed12"},
-        "fixed6": {"label": "Fixed-6", "protocol": "fixed6"},
+        # "from": an existing run of this row (e.g. a harvest's <harvest>/full) instead of running it
+        "full": {"label": "w/o PR (Full)", "protocol": "full", "from": None},
+        "fixed12": {"label": "Fixed-12", "protocol": "fixed12", "from": None},
+        "fixed6": {"label": "Fixed-6", "protocol": "fixed6", "from": None},
         "pr_learned": {"label": "PR, learned reviewer", "protocol": "pr", "reviewer": "learned",
-                       "options": {"checkpoint": "tiny-transfer-cube"}, "inputs": "previews"},
+                       "options": {"checkpoint": "tiny-transfer-cube"}, "inputs": "previews", "from": None},
         "pr_replay": {"label": "PR, replay oracle (privileged)", "protocol": "pr", "reviewer": "replay",
-                      "options": {}, "inputs": "previews"},
+                      "options": {}, "inputs": "previews", "from": None},
     },
     "review": {"max_resamples": 3, "deadline_s": 30.0},
 }
@@ -63,12 +64,6 @@ def load_config(argv=None) -> tuple[dict, list[str] | None]:
         key = item.partition("=")[0]
         if key.startswith("rows.") and key.count(".") == 2 and key.split(".")[2] not in ROW_FIELDS:
             raise SystemExit(f"--set {key}: unknown row field; known: {sorted(ROW_FIELDS)}")
-        if key.startswith("rows.") and key.count(".") == 2 and key.split(".")[2] == "from":
-            row = key.split(".")[1]
-            if row not in cfg["rows"]:
-                raise SystemExit(f"--set {key}: unknown row {row!r}; rows: {sorted(cfg['rows'])}")
-            cfg["rows"][row]["from"] = item.partition("=")[2]
-            continue
         training.apply_override(cfg, item)
     if a.out:
         cfg["out"] = a.out
