@@ -3,12 +3,14 @@
 Entities (timeline ``step``, the env's control step; ``time`` in seconds at 50 Hz):
 
 * ``cameras/<cam>`` — the observed frames (step 0 = reset);
-* ``forecast/<cam>`` — at step t + h, the preview at checkpoint h (4, 8, 12, 16) of the proposal
+* ``forecast/<cam>`` — at step t + h·S, the preview at checkpoint h (4, 8, 12, 16 policy steps;
+  S = the policy's ``action_stride``, env steps per policy step) of the proposal
   the decision at t settled on (the approved one, or the last rejected one): side by side with
   ``cameras/<cam>`` it shows the forecast beside what then happened;
 * ``review/attempt<i>/h<h>/<cam>`` — at the decision step, every proposal's checkpoint previews;
-* ``action/executed/<name>`` — the executed actions; ``action/proposed/<name>`` — the settled
-  proposal's 16 actions on the steps they were meant for (overwritten by the next decision);
+* ``action/executed/<name>`` — the executed (env-rate) actions; ``action/proposed/<name>`` — the
+  settled proposal's 16 commands on the env steps that end their intervals, t + S(j+1) - 1
+  (overwritten by the next decision);
 * ``review/k`` (scalar), ``review/log`` (text: each proposal's four statuses, blocked checkpoints,
   reasons, exceptions), ``success``, ``aborted``.
 """
@@ -26,8 +28,9 @@ from pact_rl.envs import constants as C
 class EvalEpisodeRecorder:
     """Collects one episode's frames, actions and decisions; :meth:`write_rrd` saves them."""
 
-    def __init__(self, *, cameras: tuple[str, ...], action_dim: int, title: str):
+    def __init__(self, *, cameras: tuple[str, ...], action_dim: int, title: str, action_stride: int = 1):
         self.cameras = tuple(cameras)
+        self.action_stride = int(action_stride)
         names = C.JOINT_NAMES if action_dim == C.JOINT_ACTION_DIM else (
             C.EE_NAMES if action_dim == C.EE_ACTION_DIM else tuple(f"a{i}" for i in range(action_dim)))
         self.action_names = tuple(names)
@@ -95,12 +98,12 @@ class EvalEpisodeRecorder:
             settled = d.attempts[-1] if d.attempts else None
             if settled is not None and settled.chunk is not None:
                 for j, action in enumerate(settled.chunk):
-                    at(step + j)
+                    at(step + self.action_stride * (j + 1) - 1)
                     for n, name in enumerate(self.action_names):
                         rec.log(f"action/proposed/{name}", rr.Scalars(float(action[n])))
             if settled is not None and settled.previews is not None:
                 for ci, h in enumerate(CHECKPOINTS):
-                    at(step + h)
+                    at(step + h * self.action_stride)
                     for cam, frames in settled.previews.items():
                         rec.log(f"forecast/{cam}", rr.Image(self._hwc(frames[ci])))
         for step, success, aborted in self.flags:

@@ -451,9 +451,10 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
     n_workers = min(cfg.workers, cfg.episodes)
     env_kwargs = {k: v for k, v in cfg.env_config.items() if k != "task"}
 
-    history = getattr(proposer, "history_spec", None)  # (cameras, N) for world-model proposers
+    history = getattr(proposer, "history_spec", None)  # (cameras, N, S) for world-model proposers
     if history is not None:
         env_kwargs["history"] = history
+    env_kwargs["action_stride"] = planner.action_stride  # the proposer's, from its checkpoint
 
     def build_env():
         return make_batched_env(cfg.task, n_workers, parallel=n_workers > 1, **env_kwargs)
@@ -473,6 +474,7 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
                 from pact_rl.collectors.eval_recording import EvalEpisodeRecorder
 
                 rec = EvalEpisodeRecorder(cameras=cfg.cameras, action_dim=action_dim,
+                                          action_stride=planner.action_stride,
                                           title=f"{cfg.task} / {cfg.protocol} / episode {i} / "
                                                 f"seed {seeds[i]}")
             running[w] = _Episode(i, seeds[i], rec)
@@ -593,7 +595,7 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
     episodes = [results[i] for i in range(cfg.episodes)]
     info = {"config": cfg.to_json(), "reviewer": record,
             "privileged": bool(record is not None and record["privileged"]),
-            "seeds": seeds, "wall_s": time.perf_counter() - t_start,
+            "seeds": seeds, "action_stride": planner.action_stride, "wall_s": time.perf_counter() - t_start,
             "aggregate": summarize(episodes, loop_faults=loop_faults), "episodes": episodes}
     if out is not None:
         write_json_atomic(out / "eval_info.json", info)

@@ -11,14 +11,22 @@ into one action per env step:
   raises ``abort`` and :class:`AbortOnFlag` ends the episode as a failure without executing
   anything.
 
-Keys. The planners write, next to the chunk, per-decision values broadcast over the 16 chunk steps
-("chunks", TORCHRL_NOTES §2); the wrapper caches them and emits the current step's value:
+The policy's time step. A proposer with ``action_stride`` S (env steps per policy step, read from
+its checkpoint: ``PactWAMPolicy.action_stride``) proposes 16 commands S env steps apart; the
+planners expand them to ``16·S`` env-rate commands (linear interpolation from the last executed
+command, :mod:`pact_rl.envs.commands`), and every count of the protocols is in policy steps: PR's
+k ∈ {0, 4, 8, 12, 16} executes k·S env steps, Full / Fixed-12 / Fixed-6 execute 16 / 12 / 6 policy
+steps = 16·S / 12·S / 6·S env steps. S = 1 is the env rate (the paper's setting).
+
+Keys. The planners write, next to the env-rate commands, per-decision values broadcast over the
+``16·S`` env steps ("chunks", TORCHRL_NOTES §2); the wrapper caches them and emits the current
+step's value:
 
 =====================================  ==============================  ========================
-chunk (cached, ``[B, 16, ...]``)        per step                        meaning
+chunk (cached, ``[B, 16·S, ...]``)      per step                        meaning
 =====================================  ==============================  ========================
-``("vla_action", "chunk")`` float32     ``"action"`` ``[B, d_a]``       the action
-``"approved_k_chunk"`` int64 ``[1]``    ``"approved_k"``                k of the decision
+``("vla_action", "env_chunk")`` f32     ``"action"`` ``[B, d_a]``       the env command
+``"approved_k_chunk"`` int64 ``[1]``    ``"approved_k"``                k (policy steps)
 ``"abort_chunk"`` bool ``[1]``          ``"abort"``                     end the episode now
 ``("pr", "decision_chunk")`` int64      ``("pr", "decision")``          id in the planner's log
 ``("pr", "proposals_chunk")`` int64     ``("pr", "proposals")``         proposals made
@@ -28,6 +36,9 @@ chunk (cached, ``[B, 16, ...]``)        per step                        meaning
 ``("pr", "review_latency_chunk")``      ``("pr", "review_latency")``    s, all reviews
 =====================================  ==============================  ========================
 
+The proposer's own 16 commands are ``("vla_action", "chunk")`` (not cached; kept per proposal in
+the planner's log with ``keep_previews``).
+
 Status codes: ``STATUS_CODES`` (0 no answer, 1 A, 2 R, 3 U) at checkpoints 4, 8, 12, 16. A new
 decision starts where ``"counter"`` is 1. Previews never enter the cached subtree (a rollout
 stores the cache at every step); the full per-decision record (statuses, blocked checkpoints and
@@ -36,7 +47,8 @@ reasons of every proposal, latencies, optionally previews) is in the planner's `
 Batched envs. The executors need a batch dimension (``SerialEnv(1, ...)`` for one env) and, in
 ``SerialEnv`` / ``ParallelEnv``, the cache keys primed *inside* each worker
 (:func:`executor_primer`, added by :func:`make_worker_env`); :class:`AbortOnFlag` goes *outside*,
-in an :class:`AbortableEnv` (:func:`make_batched_env`), where the policy's ``abort`` is visible.
+in an :class:`AbortableEnv` (:func:`make_batched_env`), where the policy's ``abort`` is visible;
+:class:`~pact_rl.envs.commands.LastCommand` inside each worker keeps the last executed command.
 """
 
 from __future__ import annotations
@@ -50,36 +62,40 @@ from torchrl.envs import (Compose, InitTracker, ParallelEnv, SerialEnv, TensorDi
                           TransformedEnv)
 from torchrl.modules import MultiStepActorWrapper
 
-from pact_rl.collectors.planner import (CHUNK_KEYS, HORIZON, PROTOCOL_HORIZON, PROTOCOLS,
-                                        STATUS_CODES, FixedHorizonPlanner, ProposalReviewPlanner)
+from pact_rl.collectors.planner import (CHUNK_KEYS, ENV_CHUNK_KEY, HORIZON, PROTOCOL_HORIZON, PROTOCOLS,
+                                        STATUS_CODES, FixedHorizonPlanner, ProposalReviewPlanner,
+                                        proposer_stride)
 
 __all__ = ["PROTOCOLS", "PROTOCOL_HORIZON", "STATUS_CODES", "ACTION_KEYS", "AbortOnFlag",
            "AbortableEnv", "ApprovedPrefixActorWrapper", "executor_state_spec", "executor_primer",
            "make_executor", "make_worker_env", "make_batched_env"]
 
-# the per-step keys the wrapper emits, in the order of CHUNK_KEYS
-ACTION_KEYS = [MultiStepActorWrapper._infer_action_key_from_chunk_key(k) for k in CHUNK_KEYS]
+# the per-step keys the wrapper emits, in the order of CHUNK_KEYS (the env-rate commands -> "action")
+ACTION_KEYS = ["action" if k == ENV_CHUNK_KEY else MultiStepActorWrapper._infer_action_key_from_chunk_key(k)
+               for k in CHUNK_KEYS]
 
 
 class ApprovedPrefixActorWrapper(MultiStepActorWrapper):
     """A :class:`~torchrl.modules.MultiStepActorWrapper` that replans after the first ``k``
-    actions of each chunk, ``k`` read from the cached ``k_key`` entry (TORCHRL_NOTES §2).
+    policy steps of each chunk, ``k`` read from the cached ``k_key`` entry (TORCHRL_NOTES §2).
 
     The parent replans where ``is_init`` or ``counter >= n_steps``; this wrapper maps
-    ``counter >= k`` to ``n_steps`` first, so the same partial-replan machinery (actor called on
-    the elements that replan only, caches refreshed by ``masked_scatter``) serves a variable
-    prefix. ``k = 0`` (an aborted decision) replans at the next call, if the episode goes on.
+    ``counter >= k·action_stride`` to ``n_steps`` first, so the same partial-replan machinery
+    (actor called on the elements that replan only, caches refreshed by ``masked_scatter``) serves
+    a variable prefix. ``k = 0`` (an aborted decision) replans at the next call, if the episode
+    goes on.
 
     Args:
         actor: the planner; writes every key of ``chunk_keys`` with a ``[B, n_steps, ...]`` shape.
-        n_steps: chunk length (16).
-        k_key: the per-step approved-prefix key (default ``"approved_k"``), one of
-            ``action_keys``.
+        n_steps: env steps of a chunk (``16 * action_stride``).
+        k_key: the per-step approved-prefix key (default ``"approved_k"``, in policy steps), one
+            of ``action_keys``.
+        action_stride: env steps per policy step.
         **kwargs: as :class:`~torchrl.modules.MultiStepActorWrapper` (``chunk_keys``,
             ``action_keys``, ``init_key``).
     """
 
-    def __init__(self, actor, n_steps: int = HORIZON, *, k_key="approved_k", **kwargs):
+    def __init__(self, actor, n_steps: int = HORIZON, *, k_key="approved_k", action_stride: int = 1, **kwargs):
         if kwargs.get("replan_interval") is not None:
             raise ValueError("replan_interval: ApprovedPrefixActorWrapper replans after each "
                              "approved prefix; got a fixed replan_interval "
@@ -88,12 +104,13 @@ class ApprovedPrefixActorWrapper(MultiStepActorWrapper):
         if k_key not in self.action_keys:
             raise ValueError(f"k_key: expected one of the action keys {self.action_keys}, got {k_key!r}")
         self.k_key = k_key
+        self.action_stride = int(action_stride)
 
     def _init(self, tensordict: TensorDictBase):
         counter = tensordict.get(self.counter_key, None)
         k = tensordict.get(self.k_key, None)
         if counter is not None and k is not None:
-            k = k.reshape(counter.shape)
+            k = k.reshape(counter.shape) * self.action_stride  # policy steps -> env steps
             tensordict.set(self.counter_key,
                            torch.where(counter >= k, torch.full_like(counter, self.n_steps), counter))
         super()._init(tensordict)
@@ -102,7 +119,7 @@ class ApprovedPrefixActorWrapper(MultiStepActorWrapper):
 def make_executor(proposer, protocol: str, *, action_dim: int, reviewer=None, cameras=("top",),
                   inputs: str = "previews", max_resamples: int = 3, deadline_s: float = 30.0,
                   privileged: dict | None = None, keep_previews: bool = False,
-                  log_size: int = 4096):
+                  log_size: int = 4096, action_stride: int | None = None):
     """The TorchRL actor that executes ``proposer`` under ``protocol``.
 
     Args:
@@ -115,6 +132,9 @@ def make_executor(proposer, protocol: str, *, action_dim: int, reviewer=None, ca
             :class:`~pact_rl.collectors.planner.ProposalReviewPlanner` (``"pr"`` only).
         keep_previews: keep each proposal's chunk and checkpoint previews in the log (recording).
         log_size: decisions kept in the planner's log.
+        action_stride: env steps per policy step; default the proposer's own ``action_stride``
+            (a trained policy reads it from its checkpoint), else 1. The env needs
+            :class:`~pact_rl.envs.commands.LastCommand` when it is > 1 (:func:`make_worker_env`).
 
     Returns:
         the executor; its planner (with the decision ``log``) is ``executor.actor``.
@@ -126,49 +146,53 @@ def make_executor(proposer, protocol: str, *, action_dim: int, reviewer=None, ca
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {list(PROTOCOLS)}, got {protocol!r}")
+    stride = proposer_stride(proposer, action_stride)
     if protocol == "pr":
         if reviewer is None:
             raise ValueError("reviewer: protocol 'pr' needs a Reviewer, got None")
         planner = ProposalReviewPlanner(proposer, reviewer, action_dim=action_dim, cameras=cameras,
                                         inputs=inputs, max_resamples=max_resamples,
                                         deadline_s=deadline_s, privileged=privileged,
-                                        keep_previews=keep_previews, log_size=log_size)
-        return ApprovedPrefixActorWrapper(planner, HORIZON, chunk_keys=list(CHUNK_KEYS),
-                                          action_keys=list(ACTION_KEYS))
+                                        keep_previews=keep_previews, log_size=log_size,
+                                        action_stride=stride)
+        return ApprovedPrefixActorWrapper(planner, HORIZON * stride, chunk_keys=list(CHUNK_KEYS),
+                                          action_keys=list(ACTION_KEYS), action_stride=stride)
     if reviewer is not None:
         raise ValueError(f"reviewer: protocol {protocol!r} executes a fixed prefix without review; "
                          f"got a reviewer {type(reviewer).__name__} (use protocol='pr')")
     horizon = PROTOCOL_HORIZON[protocol]
     planner = FixedHorizonPlanner(proposer, horizon, action_dim=action_dim, cameras=cameras,
-                                  keep_previews=keep_previews, log_size=log_size)
-    return MultiStepActorWrapper(planner, HORIZON, replan_interval=horizon,
+                                  keep_previews=keep_previews, log_size=log_size, action_stride=stride)
+    return MultiStepActorWrapper(planner, HORIZON * stride, replan_interval=horizon * stride,
                                  chunk_keys=list(CHUNK_KEYS), action_keys=list(ACTION_KEYS))
 
 
 # ------------------------------------------------------------------------------ specs / primers
-def executor_state_spec(action_dim: int, *, shape=()) -> Composite:
-    """Specs of the keys an executor keeps between env steps (its caches and ``"counter"``)."""
+def executor_state_spec(action_dim: int, *, shape=(), action_stride: int = 1) -> Composite:
+    """Specs of the keys an executor keeps between env steps (its caches, ``16·action_stride`` env
+    steps long, and ``"counter"``)."""
     shape = torch.Size(shape)
-    k = (HORIZON, 1)
+    n = HORIZON * int(action_stride)
+    k = (n, 1)
     spec = {
-        CHUNK_KEYS[0]: Unbounded((*shape, HORIZON, action_dim), dtype=torch.float32),
+        ENV_CHUNK_KEY: Unbounded((*shape, n, action_dim), dtype=torch.float32),
         "counter": Unbounded((*shape, 1), dtype=torch.int32),
         "approved_k_chunk": Unbounded((*shape, *k), dtype=torch.int64),
         "abort_chunk": Categorical(2, (*shape, *k), dtype=torch.bool),
         ("pr", "decision_chunk"): Unbounded((*shape, *k), dtype=torch.int64),
         ("pr", "proposals_chunk"): Unbounded((*shape, *k), dtype=torch.int64),
         ("pr", "faults_chunk"): Unbounded((*shape, *k), dtype=torch.int64),
-        ("pr", "status_chunk"): Unbounded((*shape, HORIZON, 4), dtype=torch.int64),
+        ("pr", "status_chunk"): Unbounded((*shape, n, 4), dtype=torch.int64),
         ("pr", "proposal_latency_chunk"): Unbounded((*shape, *k), dtype=torch.float32),
         ("pr", "review_latency_chunk"): Unbounded((*shape, *k), dtype=torch.float32),
     }
     return Composite(spec, shape=shape)
 
 
-def executor_primer(action_dim: int) -> TensorDictPrimer:
+def executor_primer(action_dim: int, action_stride: int = 1) -> TensorDictPrimer:
     """Zero-filled primer of :func:`executor_state_spec`; put it inside each batched-env worker
     (``ParallelEnv`` / ``SerialEnv`` only pass keys that are in the workers' specs)."""
-    return TensorDictPrimer(executor_state_spec(action_dim), default_value=0)
+    return TensorDictPrimer(executor_state_spec(action_dim, action_stride=action_stride), default_value=0)
 
 
 # ------------------------------------------------------------------------------ abort transform
@@ -273,24 +297,30 @@ class AbortableEnv(TransformedEnv):
 
 # ------------------------------------------------------------------------------ env builders
 def make_worker_env(task: str, *, sim_state: bool = True, history: tuple | None = None,
-                    **env_kwargs) -> TransformedEnv:
+                    action_stride: int = 1, **env_kwargs) -> TransformedEnv:
     """One env for a batched-env worker: ``make_env(task, sim_state=..., **env_kwargs)`` with
-    ``InitTracker`` and :func:`executor_primer` (top-level, so it pickles into worker processes
+    ``InitTracker``, :class:`~pact_rl.envs.commands.LastCommand` and :func:`executor_primer` for
+    chunks of ``16·action_stride`` env steps (top-level, so it pickles into worker processes
     through ``functools.partial``).
 
-    ``history=(cameras, num_frames)`` adds the history buffer a world-model proposer reads
+    ``history=(cameras, num_frames[, stride])`` adds the history buffer a world-model proposer reads
     (:func:`pact_rl.modules.actor.history_transform`; proposers that need it expose it as their
-    ``history_spec``)."""
+    ``history_spec``, whose stride is their ``action_stride``)."""
     from pact_rl.envs import make_env
+    from pact_rl.envs.commands import LastCommand, initial_command_key
 
     env = make_env(task, sim_state=sim_state, **env_kwargs)
-    transforms = [InitTracker()]
+    action_dim = env.action_spec.shape[-1]
+    transforms = [InitTracker(), LastCommand(action_dim, init_key=initial_command_key(
+        env_kwargs.get("action_mode", "joint")))]
     if history is not None:
         from pact_rl.modules.actor import history_transform
 
-        cameras, num_frames = history
-        transforms.append(history_transform(tuple(cameras), int(num_frames)))
-    transforms.append(executor_primer(env.action_spec.shape[-1]))
+        if len(history) not in (2, 3):
+            raise ValueError(f"history: expected (cameras, num_frames) or (cameras, num_frames, stride), got {history!r}")
+        cameras, num_frames, stride = (*history, 1)[:3]
+        transforms.append(history_transform(tuple(cameras), int(num_frames), stride=int(stride)))
+    transforms.append(executor_primer(action_dim, action_stride))
     return TransformedEnv(env, Compose(*transforms))
 
 

@@ -45,6 +45,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from pact_rl.collectors.planner import IMAGE_KEY, to_uint8
 from pact_rl.collectors.proposers import CHUNK_KEY, HORIZON, forecast_key
+from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
 
 __all__ = ["HARVEST_FORMAT", "HarvestingProposer", "harvest_proposals", "relabel_proposals", "add_harvest_parser",
            "cmd_harvest"]
@@ -57,7 +58,8 @@ class HarvestingProposer(TensorDictModuleBase):
     """A proposer wrapper that stages every proposal it makes: ``staging/<episode_seed>_<step>.npz``
     (uncompressed, so that staging costs milliseconds of the proposal's latency) with the
     instruction, the current uint8 frame and the 16 uint8 previews of each camera, the chunk
-    (float64 ``[16, d_a]``), the simulator state and step. It writes nothing into the tensordict
+    (float64 ``[16·S, d_a]``: the env-rate commands of a proposer with ``action_stride`` S, as the
+    executor runs them), the simulator state and step. It writes nothing into the tensordict
     beyond what the wrapped proposer writes, and never touches the proposer's random generator.
 
     Contract: in the wrapped proposer's in_keys + ``"language_instruction"``, ``("observation",
@@ -73,8 +75,10 @@ class HarvestingProposer(TensorDictModuleBase):
         self.cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
         self.staging = Path(staging)
         self.staging.mkdir(parents=True, exist_ok=True)
+        self.action_stride = int(getattr(proposer, "action_stride", 1) or 1)
         self.in_keys = list(dict.fromkeys([*proposer.in_keys, "language_instruction",
-                                           *((*IMAGE_KEY, c) for c in self.cameras), *_SIM_KEYS]))
+                                           *((*IMAGE_KEY, c) for c in self.cameras), *_SIM_KEYS,
+                                           *([LAST_COMMAND_KEY] if self.action_stride > 1 else [])]))
         self.out_keys = list(proposer.out_keys)
         self.staged = 0
         self.invalid = 0
@@ -97,7 +101,8 @@ class HarvestingProposer(TensorDictModuleBase):
             seed = int(tensordict.get("episode_seed")[b].reshape(-1)[0])
             step = int(tensordict.get(("sim", "step"))[b].reshape(-1)[0])
             arrays["meta"] = np.array(json.dumps({"instruction": instructions[b], "episode_seed": seed,
-                                                  "step": step, "cameras": list(self.cameras)}))
+                                                  "step": step, "cameras": list(self.cameras),
+                                                  "action_stride": self.action_stride}))
             np.savez(self.staging / f"{seed}_{step:05d}.npz", **arrays)
             self.staged += 1
         return out
@@ -105,7 +110,10 @@ class HarvestingProposer(TensorDictModuleBase):
     def _arrays(self, out, td, chunks, b) -> dict | None:
         if chunks is None or chunks.ndim != 3 or chunks.shape[1] != HORIZON or not torch.isfinite(chunks[b]).all():
             return None
-        arrays = {"actions": chunks[b].detach().double().cpu().numpy(),
+        chunk = chunks[b: b + 1].detach().float()
+        if self.action_stride > 1:  # the env-rate commands the executor runs (pact_rl.envs.commands)
+            chunk = expand_commands(chunk, td.get(LAST_COMMAND_KEY)[b: b + 1].float(), self.action_stride)
+        arrays = {"actions": chunk[0].double().cpu().numpy(),
                   "sim_state": td.get(("sim", "state"))[b].detach().double().cpu().numpy().reshape(-1)}
         for cam in self.cameras:
             prev = out.get(forecast_key(cam), None)
@@ -200,7 +208,8 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
                     continue
                 priv = dict(task=task, variant=variant, action_mode=action_mode, instructions=instructions,
                             episode_seed=meta["episode_seed"], step=meta["step"],
-                            sim_state=z["sim_state"], actions=z["actions"])
+                            sim_state=z["sim_state"], actions=z["actions"],
+                            action_stride=int(meta.get("action_stride", 1)))
                 labels = labeller.label_prefixes(priv)
                 steps = [d["step"] for d in ep["decisions"]]
                 source = {"proposer": proposer if isinstance(proposer, str) else type(proposer).__name__,

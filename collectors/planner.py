@@ -16,8 +16,11 @@ episode's ``exception`` is the fault of its last proposal when that one faulted
 :class:`FixedHorizonPlanner` is the baselines' planner: one proposal, no review, k = the
 protocol's horizon; a proposer failure aborts the episode with the exception recorded.
 
-Both write the chunk keys of :data:`CHUNK_KEYS` (``[B, 16, ...]``, per-decision values broadcast
-over the chunk steps) and append one record per decision to their ``log``
+Both write the chunk keys of :data:`CHUNK_KEYS` at the env rate (``[B, 16·S, ...]`` for a proposer
+with ``action_stride`` S: the proposal's 16 commands expanded by
+:func:`pact_rl.envs.commands.expand_commands` from the last executed command
+``("observation", "last_command")`` under :data:`ENV_CHUNK_KEY`, per-decision values broadcast over
+the env steps); ``k`` and the fixed horizons count policy steps (k policy steps = k·S env steps) and append one record per decision to their ``log``
 (:class:`DecisionLog`), keyed by the id written under ``("pr", "decision_chunk")``. Latencies:
 ``proposal_latency_s`` is the wall time of the proposer call that produced a proposal (a batched
 call serves the elements it proposes for together: that is the time each waits), ``review
@@ -39,16 +42,20 @@ from tensordict.nn import TensorDictModuleBase
 
 from pact_rl.collectors.controller import CHECKPOINTS
 from pact_rl.collectors.proposers import ATTEMPT_KEY, CHUNK_KEY, HORIZON, forecast_key
+from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
 
-__all__ = ["PROTOCOLS", "PROTOCOL_HORIZON", "CHUNK_KEYS", "STATUS_CODES", "Attempt", "Decision",
+__all__ = ["PROTOCOLS", "PROTOCOL_HORIZON", "CHUNK_KEYS", "ENV_CHUNK_KEY", "STATUS_CODES", "Attempt", "Decision",
            "DecisionLog", "FixedHorizonPlanner", "ProposalReviewPlanner"]
 
 PROTOCOL_HORIZON = {"full": 16, "fixed12": 12, "fixed6": 6}
 PROTOCOLS = ("pr", *PROTOCOL_HORIZON)
 STATUS_CODES = {None: 0, "A": 1, "R": 2, "U": 3}
 
+# the env-rate commands the executor caches and emits one per env step as "action" (the proposer's
+# 16 policy-rate commands stay under CHUNK_KEY, ("vla_action", "chunk"))
+ENV_CHUNK_KEY = ("vla_action", "env_chunk")
 CHUNK_KEYS = (
-    CHUNK_KEY,
+    ENV_CHUNK_KEY,
     "approved_k_chunk",
     "abort_chunk",
     ("pr", "decision_chunk"),
@@ -193,6 +200,20 @@ def _instructions(td: TensorDictBase) -> list[str]:
     return value
 
 
+def proposer_stride(proposer, action_stride: int | None = None) -> int:
+    """The env steps per policy step a planner executes ``proposer``'s chunks at: ``action_stride``
+    when given (it must agree with the proposer's own), else the proposer's ``action_stride``
+    (read from its checkpoint), else 1."""
+    own = getattr(proposer, "action_stride", None)
+    stride = own if action_stride is None else action_stride
+    stride = 1 if stride is None else stride
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"action_stride: expected an int >= 1 (env steps per policy step), got {stride!r}")
+    if own is not None and own != stride:
+        raise ValueError(f"action_stride: the proposer was trained at action_stride {own}, got {stride}")
+    return int(stride)
+
+
 def _int_or_none(td: TensorDictBase, key, b: int) -> int | None:
     v = td.get(key, None)
     return None if v is None else int(v[b].reshape(-1)[0])
@@ -202,7 +223,7 @@ class _PlannerBase(TensorDictModuleBase):
     protocol: str
 
     def __init__(self, proposer, *, action_dim: int, cameras=("top",), keep_previews: bool = False,
-                 log_size: int = 4096):
+                 log_size: int = 4096, action_stride: int | None = None):
         super().__init__()
         if not isinstance(proposer, TensorDictModuleBase):
             raise TypeError(f"proposer: expected a TensorDictModuleBase writing {CHUNK_KEY}, got "
@@ -217,9 +238,16 @@ class _PlannerBase(TensorDictModuleBase):
         self.cameras = cameras
         self.keep_previews = bool(keep_previews)
         self.log = DecisionLog(log_size)
+        self.action_stride = proposer_stride(proposer, action_stride)
         self.in_keys = list(dict.fromkeys([*proposer.in_keys, "language_instruction",
-                                           *((*IMAGE_KEY, c) for c in cameras)]))
+                                           *((*IMAGE_KEY, c) for c in cameras),
+                                           *([LAST_COMMAND_KEY] if self.action_stride > 1 else [])]))
         self.out_keys = list(CHUNK_KEYS)
+
+    @property
+    def env_steps(self) -> int:
+        """Env steps of a full chunk: ``16 * action_stride``."""
+        return HORIZON * self.action_stride
 
     # ------------------------------------------------------------------ proposing
     def _propose(self, td: TensorDictBase):
@@ -277,13 +305,14 @@ class _PlannerBase(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ writing
     def _write(self, td: TensorDictBase, chunks: torch.Tensor, decisions: list[Decision]) -> TensorDictBase:
-        B, dev = td.shape[0], td.device
+        B, dev, n = td.shape[0], td.device, self.env_steps
 
         def per_step(values, dtype, width=1):
             t = torch.as_tensor(values, dtype=dtype).reshape(B, 1, width)
-            return t.expand(B, HORIZON, width).clone().to(dev)
+            return t.expand(B, n, width).clone().to(dev)
 
         td.set(CHUNK_KEY, chunks.to(dev))
+        td.set(ENV_CHUNK_KEY, self.env_commands(td, chunks).to(dev))
         td.set("approved_k_chunk", per_step([d.k for d in decisions], torch.int64))
         td.set("abort_chunk", per_step([d.aborted for d in decisions], torch.bool))
         td.set(("pr", "decision_chunk"), per_step([d.id for d in decisions], torch.int64))
@@ -299,6 +328,18 @@ class _PlannerBase(TensorDictModuleBase):
         for d in decisions:
             self.log.add(d)
         return td
+
+    def env_commands(self, td: TensorDictBase, chunks: torch.Tensor) -> torch.Tensor:
+        """The env-rate commands ``[B, 16·S, d_a]`` of policy-rate ``chunks`` ``[B, 16, d_a]``,
+        interpolated from each element's last executed command (``S = 1``: the chunks)."""
+        if self.action_stride == 1:
+            return chunks
+        last = td.get(LAST_COMMAND_KEY, None)
+        if last is None:
+            raise KeyError(f"{LAST_COMMAND_KEY!r}: a proposer with action_stride {self.action_stride} needs the "
+                           "last executed command in the observation (pact_rl.envs.commands.LastCommand; "
+                           "make_worker_env adds it)")
+        return expand_commands(chunks, last.to(chunks), self.action_stride)
 
     def _new_decision(self, td: TensorDictBase, b: int) -> Decision:
         return Decision(id=self.log.new_id(), protocol=self.protocol,
@@ -319,11 +360,12 @@ class _PlannerBase(TensorDictModuleBase):
 class FixedHorizonPlanner(_PlannerBase):
     """One proposal per decision, executed for ``horizon`` steps without review (the baselines).
 
-    The executor is ``MultiStepActorWrapper(planner, 16, replan_interval=horizon)``; ``k`` in the
-    record is ``horizon``. A proposer failure aborts the episode (nothing to execute) and is
-    recorded as the decision's exception.
+    The executor is ``MultiStepActorWrapper(planner, 16·S, replan_interval=horizon·S)``; ``k`` in
+    the record is ``horizon`` (policy steps). A proposer failure aborts the episode (nothing to
+    execute) and is recorded as the decision's exception.
 
-    Contract: in the proposer's in_keys; out :data:`CHUNK_KEYS` ``[B, 16, ...]``.
+    Contract: in the proposer's in_keys (and ``("observation", "last_command")`` for S > 1); out
+    :data:`CHUNK_KEYS` ``[B, 16·S, ...]``.
     """
 
     def __init__(self, proposer, horizon: int, **kwargs):
@@ -381,10 +423,12 @@ class ProposalReviewPlanner(_PlannerBase):
             ``sim_state=True``) and ``actions`` (the proposal) per request.
         keep_previews: keep each proposal's chunk and checkpoint previews in the log.
         log_size: decisions kept in the log.
+        action_stride: env steps per policy step (default: the proposer's ``action_stride``, 1 if
+            it has none); k is counted in policy steps.
 
     Contract: in the proposer's in_keys, ``"language_instruction"``, ``("observation", "image",
     cam)`` uint8 ``[B, 3, H, W]`` (a history ``[B, N, 3, H, W]``: the last frame); writes
-    ``ATTEMPT_KEY`` for the proposer; out :data:`CHUNK_KEYS` ``[B, 16, ...]``. Elements are
+    ``ATTEMPT_KEY`` for the proposer; out :data:`CHUNK_KEYS` ``[B, 16·S, ...]``. Elements are
     reviewed one after the other; each review starts its four requests at once, each on its own
     thread (:func:`~pact_rl.collectors.review.review_proposal`), so requests of an earlier
     proposal that are still running (cancelled after a veto, or past their deadline) never delay
@@ -395,11 +439,12 @@ class ProposalReviewPlanner(_PlannerBase):
 
     def __init__(self, proposer, reviewer, *, action_dim: int, cameras=("top",),
                  inputs: str = "previews", max_resamples: int = 3, deadline_s: float = 30.0,
-                 privileged: dict | None = None, keep_previews: bool = False, log_size: int = 4096):
+                 privileged: dict | None = None, keep_previews: bool = False, log_size: int = 4096,
+                 action_stride: int | None = None):
         from pact_rl.collectors.review import INPUT_CONDITIONS, Reviewer
 
         super().__init__(proposer, action_dim=action_dim, cameras=cameras,
-                         keep_previews=keep_previews, log_size=log_size)
+                         keep_previews=keep_previews, log_size=log_size, action_stride=action_stride)
         if not isinstance(reviewer, Reviewer):
             raise TypeError(f"reviewer: expected a pact_rl.collectors.review.Reviewer, got "
                             f"{type(reviewer).__name__}")
@@ -445,8 +490,8 @@ class ProposalReviewPlanner(_PlannerBase):
             return None
         return {**self.privileged, "episode_seed": _int_or_none(td, "episode_seed", b),
                 "sim_state": td.get(("sim", "state"))[b].detach().cpu().numpy().astype(np.float64),
-                "step": _int_or_none(td, ("sim", "step"), b),
-                "actions": chunk.numpy().astype(np.float64)}
+                "step": _int_or_none(td, ("sim", "step"), b), "action_stride": self.action_stride,
+                "actions": self.env_commands(td[b:b + 1], chunk[None])[0].numpy().astype(np.float64)}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from pact_rl.collectors.review import review_proposal

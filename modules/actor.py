@@ -12,12 +12,20 @@
    ``("forecast", "image", cam)`` float32 ``[B, T, 3, S, S]`` in [0, 1], the decoded previews of
    ``O_{t+1} .. O_{t+T}`` that Proposal Review shows its reviewers.
 
+The policy's time step. ``action_stride`` S (``policy.json``, set by ``recipes/train_wam.py``'s
+``model.action_stride``) is the number of env steps per policy step: the history holds every S-th
+frame, and the chunk's 16 commands are S env steps apart, so a full chunk spans 16·S env steps.
+``("vla_action", "chunk")`` stays the policy's 16 commands; ``pact_rl.collectors`` expands them to
+env-rate commands (``pact_rl.envs.commands.expand_commands``) and counts Proposal Review's k and
+the fixed protocols in policy steps.
+
 The history comes from the env: :func:`history_transform` is a TorchRL transform (an unsqueeze and
-TorchRL's ``CatFrames`` with ``padding="same"``) that keeps the last ``N`` frames of every camera
-under ``("history", "image", cam)`` and repeats the earliest frame at episode start, as the
-training windows do (``pact_rl.data.windows``). Executing chunks is the job of
-``torchrl.modules.MultiStepActorWrapper`` (fixed horizons) or ``pact_rl.collectors`` (Proposal
-Review); the actor is called once per decision.
+:class:`StridedCatFrames`, TorchRL's ``CatFrames`` with ``padding="same"`` that keeps every S-th
+frame) that holds the last ``N`` policy-step frames of every camera under ``("history", "image",
+cam)`` and repeats the earliest frame at episode start, as the training windows do
+(``pact_rl.data.windows``). Executing chunks is the job of ``torchrl.modules.MultiStepActorWrapper``
+(fixed horizons) or ``pact_rl.collectors`` (Proposal Review); the actor is called once per
+decision.
 
 Checkpoints (written by ``recipes/train_wam.py``, read by :func:`load_policy`) are directories::
 
@@ -48,20 +56,66 @@ from pact_rl.modules.codec import CodecDecoder, TiTokVAE, codec_fingerprint, loa
 from pact_rl.modules.flow import JointFlowSampler, load_flow
 from pact_rl.modules.history import HistoryEncoder, load_history_encoder
 
-__all__ = ["PactWAMPolicy", "history_transform", "save_policy", "load_policy", "policy_proposer", "POLICY_FORMAT"]
+__all__ = ["PactWAMPolicy", "StridedCatFrames", "history_transform", "save_policy", "load_policy",
+           "policy_proposer", "POLICY_FORMAT", "check_stride"]
 
 POLICY_FORMAT = "pact_rl.policy/1"
 
 
-def history_transform(cameras: Sequence[str], num_frames: int, *,
+def check_stride(value, name: str = "action_stride") -> int:
+    """``value`` as the int ``>= 1`` it must be, or a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name}: expected an int >= 1 (env steps per policy step), got {value!r}")
+    return int(value)
+
+
+class StridedCatFrames(CatFrames):
+    """TorchRL's ``CatFrames`` keeping every ``stride``-th frame: ``N`` frames ``stride`` env
+    steps apart, the newest last (``t-(N-1)·stride, ..., t-stride, t``).
+
+    It buffers the last ``stride·(N-1)+1`` frames (``CatFrames`` with ``padding="same"``: at reset
+    the buffer holds copies of the first frame, as training windows repeat frame 0 before an
+    episode's start) and writes the strided selection; partial resets (``"_reset"``) reset only
+    their elements. ``stride=1`` is plain ``CatFrames(N)``.
+    """
+
+    def __init__(self, N: int, stride: int = 1, *, dim: int, in_keys, out_keys, padding: str = "same"):
+        self.num_frames, self.stride = int(N), check_stride(stride, "stride")
+        super().__init__(self.stride * (self.num_frames - 1) + 1, dim=dim, in_keys=in_keys, out_keys=out_keys,
+                         padding=padding)
+
+    def _call(self, next_tensordict: TensorDictBase, _reset=None) -> TensorDictBase:
+        next_tensordict = super()._call(next_tensordict, _reset=_reset)
+        if self.stride > 1:
+            for key in self.out_keys:
+                frames = next_tensordict.get(key)
+                idx = torch.arange(0, self.N, self.stride, device=frames.device)
+                next_tensordict.set(key, frames.index_select(frames.ndim + self.dim, idx))
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec = super().transform_observation_spec(observation_spec)
+        if self.stride > 1:
+            for key in self.out_keys:
+                spec = observation_spec[key]
+                shape = list(spec.shape)
+                shape[self.dim] = shape[self.dim] // self.N * self.num_frames
+                observation_spec[key] = type(spec)(shape=torch.Size(shape), dtype=spec.dtype, device=spec.device,
+                                                   **({"low": spec.space.low.min(), "high": spec.space.high.max()}
+                                                      if hasattr(spec.space, "low") else {}))
+        return observation_spec
+
+
+def history_transform(cameras: Sequence[str], num_frames: int, *, stride: int = 1,
                       in_prefix: tuple[str, ...] = ("observation", "image"),
                       out_prefix: tuple[str, ...] = ("history", "image")) -> Compose:
     """The history buffer as a TorchRL transform for the env.
 
     For each camera, ``(*in_prefix, cam)`` uint8 ``[*B, 3, H, W]`` -> ``(*out_prefix, cam)`` uint8
-    ``[*B, num_frames, 3, H, W]``, oldest -> newest (index -1 = the current frame). At reset the
-    buffer holds ``num_frames`` copies of the first frame (``CatFrames(padding="same")``), so the
-    earliest frame repeats until the episode has ``num_frames`` frames.
+    ``[*B, num_frames, 3, H, W]``: the frames ``t-(num_frames-1)·stride, ..., t-stride, t``, oldest ->
+    newest (index -1 = the current frame); ``stride`` is the policy's ``action_stride``. At reset the
+    buffer holds copies of the first frame (``padding="same"``), so the earliest frame repeats until
+    the episode is long enough: the training windows' padding (``WindowSpec.history_frames``).
 
     Examples:
         >>> from torchrl.envs import TransformedEnv, SerialEnv
@@ -81,7 +135,8 @@ def history_transform(cameras: Sequence[str], num_frames: int, *,
     src = [(*in_prefix, c) for c in cameras]
     dst = [(*out_prefix, c) for c in cameras]
     return Compose(UnsqueezeTransform(dim=-4, in_keys=src, out_keys=dst),
-                   CatFrames(num_frames, dim=-4, in_keys=dst, padding="same"))
+                   StridedCatFrames(num_frames, check_stride(stride, "stride"), dim=-4, in_keys=dst,
+                                    out_keys=dst, padding="same"))
 
 
 class PactWAMPolicy(TensorDictSequential):
@@ -162,14 +217,20 @@ class PactWAMPolicy(TensorDictSequential):
     previews_source = "decoded"  # its previews are the codec's decoding of forecast latents
 
     @property
-    def history_spec(self) -> tuple[tuple[str, ...], int]:
-        """``(cameras, N)``: what the env's history buffer must hold (used by
+    def action_stride(self) -> int:
+        """S, env steps per policy step, from the checkpoint (1 for checkpoints from before it
+        was recorded: they were trained at the env rate)."""
+        return check_stride(self.metadata.get("action_stride", 1))
+
+    @property
+    def history_spec(self) -> tuple[tuple[str, ...], int, int]:
+        """``(cameras, N, S)``: what the env's history buffer must hold (used by
         ``pact_rl.collectors.evaluate`` to add :func:`history_transform` to every env worker)."""
-        return self.cameras, self.num_frames
+        return self.cameras, self.num_frames, self.action_stride
 
     def history_transform(self) -> Compose:
         """The env transform this policy reads its history from."""
-        return history_transform(self.cameras, self.num_frames)
+        return history_transform(self.cameras, self.num_frames, stride=self.action_stride)
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
@@ -181,7 +242,7 @@ class PactWAMPolicy(TensorDictSequential):
 # ------------------------------------------------------------------------------------ checkpoints
 def save_policy(path: str | os.PathLike, *, history_encoder: HistoryEncoder, flow, codec: TiTokVAE,
                 action_normalizer: Normalizer, latent_normalizers: dict[str, Normalizer],
-                extra: dict | None = None) -> Path:
+                action_stride: int = 1, extra: dict | None = None) -> Path:
     """Write a policy checkpoint directory (layout in the module docstring) atomically: built
     under ``<path>.partial`` and renamed."""
     import shutil
@@ -203,6 +264,7 @@ def save_policy(path: str | os.PathLike, *, history_encoder: HistoryEncoder, flo
     meta = {"format": POLICY_FORMAT, "cameras": list(history_encoder.config.cameras),
             "allocation": history_encoder.config.allocation, "variant": flow.config.variant,
             "action_dim": flow.config.action_dim, "horizon": flow.config.horizon,
+            "action_stride": check_stride(action_stride),
             "codec_fingerprint": codec_fingerprint(codec), "flow_fingerprint": flow_fingerprint(flow),
             **(extra or {})}
     (partial / "policy.json").write_text(json.dumps(meta, indent=2) + "\n")

@@ -78,6 +78,17 @@ def check_tensor(x: torch.Tensor, key: NestedKey, shape: list[int]) -> None:
         raise ValueError(f"{key!r}: expected shape {shape}, got {list(x.shape)}")
 
 
+def _mean(err: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    """Mean of ``err²`` over every entry, or over the entries of the pairs with ``weight`` 1
+    (``err`` [B, T, ...], ``weight`` [B, T]); 0 when no pair is real."""
+    sq = err.pow(2)
+    if weight is None:
+        return sq.mean()
+    w = weight.reshape(*weight.shape, *([1] * (sq.ndim - 2)))
+    n = w.sum() * (sq[0, 0].numel())
+    return (sq * w).sum() / n.clamp_min(1.0)
+
+
 class FlowMatchingLoss(LossModule):
     """Linear-path conditional flow matching for :class:`~pact_rl.modules.flow.FlowTransformer`.
 
@@ -105,6 +116,9 @@ class FlowMatchingLoss(LossModule):
         cameras: the camera names in view order (``len == FlowConfig.num_views``); ``None`` for
             ``action_only``.
         lambda_action, lambda_visual: λ_a, λ_v (paper default 1, 1).
+        mask_padding: leave the pairs flagged by ``pad_mask`` out of both terms (each modality's
+            mean runs over the real pairs' entries); ``False`` (default) learns them, i.e. the
+            hold at the end of an episode.
 
     Examples:
         >>> import torch
@@ -131,12 +145,15 @@ class FlowMatchingLoss(LossModule):
             action: normalized target actions ``[B, T, d_a]``. Defaults to ``("target", "action")``.
             latents: prefix of the normalized target latents; the camera name is appended,
                 ``[B, T, K, d_v]`` each. Defaults to ``("target", "latents")``.
+            pad_mask: bool ``[B, T]``, true on pairs past the episode's end; read only with
+                ``mask_padding=True``. Defaults to ``"action_is_pad"`` (LeRobot's name).
         """
 
         context_hidden: NestedKey = ("context", "hidden")
         context_mask: NestedKey = ("context", "mask")
         action: NestedKey = ("target", "action")
         latents: NestedKey = ("target", "latents")
+        pad_mask: NestedKey = "action_is_pad"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -146,7 +163,7 @@ class FlowMatchingLoss(LossModule):
     target_flow_params: TensorDictParams
 
     def __init__(self, flow: FlowTransformer, *, cameras: Sequence[str] | None = None,
-                 lambda_action: float = 1.0, lambda_visual: float = 1.0) -> None:
+                 lambda_action: float = 1.0, lambda_visual: float = 1.0, mask_padding: bool = False) -> None:
         if not isinstance(flow, FlowTransformer):
             raise TypeError(f"flow: expected a FlowTransformer, got {type(flow).__name__}")
         self._in_keys = self._out_keys = None
@@ -155,6 +172,9 @@ class FlowMatchingLoss(LossModule):
         self.config = flow.config
         self.register_coeff_buffer("lambda_action", _check_weight(lambda_action, "lambda_action"))
         self.register_coeff_buffer("lambda_visual", _check_weight(lambda_visual, "lambda_visual"))
+        if not isinstance(mask_padding, bool):
+            raise TypeError(f"mask_padding: expected a bool, got {mask_padding!r}")
+        self.mask_padding = mask_padding
         self.convert_to_functional(flow, "flow")
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -165,7 +185,8 @@ class FlowMatchingLoss(LossModule):
         if self._in_keys is None:
             k = self.tensor_keys
             self._in_keys = [k.context_hidden, k.context_mask, k.action,
-                             *(join_key(k.latents, cam) for cam in self.cameras)]
+                             *(join_key(k.latents, cam) for cam in self.cameras),
+                             *([k.pad_mask] if self.mask_padding else [])]
         return self._in_keys
 
     @in_keys.setter
@@ -250,13 +271,23 @@ class FlowMatchingLoss(LossModule):
             context = self.flow.precompute_context(hidden, mask)
             v_a, v_v = self.flow(xs_a, xs_v, s, context)
 
+        weight = self._pair_weights(tensordict, B, device)  # [B, T] or None
         with torch.autocast(device_type=device.type, enabled=False):  # the loss in float32
-            mse_a = (v_a.float() - u_a).pow(2).mean()  # = E_batch[ ||v_a - u_a||² / n_a ]
+            mse_a = _mean(v_a.float() - u_a, weight)  # = E_batch[ ||v_a - u_a||² / n_a ]
             out = {"loss_action": self.lambda_action * mse_a, "mse_action": mse_a.detach()}
             if v_v is not None:
-                mse_v = (v_v.float() - u_v).pow(2).mean()  # = E_batch[ ||v_v - u_v||² / n_v ]
+                mse_v = _mean(v_v.float() - u_v, weight)  # = E_batch[ ||v_v - u_v||² / n_v ]
                 out.update(loss_visual=self.lambda_visual * mse_v, mse_visual=mse_v.detach())
         return TensorDict(out, batch_size=[])
+
+    def _pair_weights(self, td: TensorDictBase, B: int, device) -> torch.Tensor | None:
+        if not self.mask_padding:
+            return None
+        key, T = self.tensor_keys.pad_mask, self.config.horizon
+        pad = get_entry(td, key, f"the pad mask [B, {T}] bool (mask_padding=True)")
+        if pad.dtype != torch.bool or list(pad.shape) != [B, T]:
+            raise ValueError(f"{key!r}: expected a bool tensor [{B}, {T}], got {pad.dtype} {list(pad.shape)}")
+        return (~pad).to(device=device, dtype=torch.float32)
 
     @staticmethod
     def _check_noise(noise, name: str, shape: list[int]) -> torch.Tensor:

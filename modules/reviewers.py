@@ -511,7 +511,8 @@ class _Trace:
         self.grip_open: list[np.ndarray] = []  # [2] normalized opening
         self.obj_vz0 = np.zeros(0)  # [n_obj] vertical velocity at the decision state (m/s)
         self.max_stage = 0
-        self.ended = False  # the episode ended (success or divergence) before 16 steps
+        self.ended = False  # the episode ended (success or divergence) before the chunk's end
+        self.stride = 1  # env steps per policy step: checkpoint h ends at env step h * stride
 
     @property
     def n_steps(self) -> int:
@@ -604,11 +605,15 @@ class ReplayReviewer(Reviewer):
                    if k not in p]
         if missing:
             raise ValueError(f"privileged: missing keys {missing}")
+        stride = p.get("action_stride", 1)
+        if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+            raise ValueError(f"privileged['action_stride']: expected an int >= 1, got {stride!r}")
         actions = np.asarray(p["actions"], dtype=np.float64)
-        if actions.ndim != 2 or actions.shape[0] != CHECKPOINTS[-1]:
-            raise ValueError(f"privileged['actions']: expected the proposed chunk [16, d_a], "
-                             f"got shape {list(actions.shape)}")
-        return dict(p, actions=actions, sim_state=np.asarray(p["sim_state"], dtype=np.float64))
+        if actions.ndim != 2 or actions.shape[0] != CHECKPOINTS[-1] * stride:
+            raise ValueError(f"privileged['actions']: expected the env-rate commands of the proposal "
+                             f"[16 * action_stride = {CHECKPOINTS[-1] * stride}, d_a], got shape {list(actions.shape)}")
+        return dict(p, actions=actions, action_stride=int(stride),
+                    sim_state=np.asarray(p["sim_state"], dtype=np.float64))
 
     def _replayer(self, p: dict):
         from pact_rl.envs.replay import SimReplayer
@@ -624,7 +629,7 @@ class ReplayReviewer(Reviewer):
     @staticmethod
     def _key(p: dict) -> str:
         h = hashlib.sha1()
-        for k in ("task", "variant", "action_mode", "episode_seed", "step"):
+        for k in ("task", "variant", "action_mode", "episode_seed", "step", "action_stride"):
             h.update(repr(p[k] if not hasattr(p[k], "item") else np.asarray(p[k]).tolist()).encode())
         h.update(repr(p.get("instructions", "train")).encode())
         h.update(p["sim_state"].tobytes())
@@ -673,6 +678,7 @@ class ReplayReviewer(Reviewer):
                     return self._cache[key]
             tr = _Trace()
             tr.max_stage = rep.env.task.max_stage
+            tr.stride = p["action_stride"]
             ts = rep.restore(p["episode_seed"], p["sim_state"], p["step"])
             self._observe(rep.env, scene, ts.observation, tr)
             tr.obj_vz0 = rep.env.physics.data.qvel[scene.obj_vz_dof].copy()
@@ -746,13 +752,15 @@ class ReplayReviewer(Reviewer):
         return None
 
     def judge(self, tr: _Trace, h: int) -> ReviewAnswer:
-        """The answer for the prefix of the first ``h`` actions of a replayed chunk."""
+        """The answer for the prefix of the first ``h`` policy steps (``h * stride`` env steps) of
+        a replayed chunk; a failure at env step s blocks the first checkpoint at or after policy
+        step ``ceil(s / stride)``."""
         if h not in CHECKPOINTS:
             raise ValueError(f"h: expected one of {list(CHECKPOINTS)}, got {h!r}")
         fail = self._failure(tr)
-        if fail is not None and fail[0] <= h:
+        if fail is not None and fail[0] <= h * tr.stride:
             step, reason = fail
-            return ReviewAnswer("R", _ceil_checkpoint(step), reason)
+            return ReviewAnswer("R", _ceil_checkpoint(math.ceil(step / tr.stride)), reason)
         if self.progress_required:
             safe = tr.n_steps if fail is None else fail[0] - 1  # the chunk's steps before any failure
             why = self._progress(tr, safe)

@@ -133,24 +133,26 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
-def _pick_decision(rec: Recording, camera: str) -> dict | None:
-    """The decision shown for an episode: among those with k > 0 whose real frames at t+16 exist,
-    the one with the most motion between t and t+16 (what the forecast had to predict); else the
+def _pick_decision(rec: Recording, camera: str, action_stride: int = 1) -> dict | None:
+    """The decision shown for an episode: among those with k > 0 whose real frames at t+16·S exist,
+    the one with the most motion between t and t+16·S (what the forecast had to predict); else the
     first decision."""
     decisions = rec.decisions()
     frames = {s: v for s, v in rec.images(f"cameras/{camera}")}
     best, score = None, -1.0
+    end = CHECKPOINTS[-1] * action_stride
     for d in decisions:
         t = d["step"]
-        if d["k"] > 0 and t in frames and t + CHECKPOINTS[-1] in frames:
-            motion = float(np.abs(frames[t + 16].astype(np.int16) - frames[t].astype(np.int16)).mean())
+        if d["k"] > 0 and t in frames and t + end in frames:
+            motion = float(np.abs(frames[t + end].astype(np.int16) - frames[t].astype(np.int16)).mean())
             if motion > score:
                 best, score = d, motion
     return best or (decisions[0] if decisions else None)
 
 
 def forecast_sheet(recordings, path: str | Path, *, camera: str = "top", scale: int = 2,
-                   labels: list[str] | None = None, steps: list[int | None] | None = None) -> Path:
+                   labels: list[str] | None = None, steps: list[int | None] | None = None,
+                   action_stride: int = 1) -> Path:
     """A PNG "forecast vs reality" sheet: one block per recording (episode).
 
     Each block: a caption (``labels[i]`` or the recording's file name, the decision step t, k, the
@@ -159,7 +161,9 @@ def forecast_sheet(recordings, path: str | Path, *, camera: str = "top", scale: 
     (green A, red R, amber U) — above the real row: the frame the decision saw at t, then the real
     frames at t+4/8/12/16. Frames after t+k followed the next decision's proposal (the robot
     replanned at t+k). ``steps[i]`` picks the decision at that step (default
-    :func:`_pick_decision`: the most motion among decisions with k > 0).
+    :func:`_pick_decision`: the most motion among decisions with k > 0). ``action_stride`` S: the
+    policy's env steps per policy step; checkpoint h is the env step t + h·S (eval_info.json's
+    ``action_stride``).
     """
     from PIL import Image, ImageDraw
 
@@ -186,7 +190,7 @@ def forecast_sheet(recordings, path: str | Path, *, camera: str = "top", scale: 
         chosen = None
         if steps is not None and i < len(steps) and steps[i] is not None:
             chosen = next((d for d in rec.decisions() if d["step"] == steps[i]), None)
-        d = chosen or _pick_decision(rec, camera)
+        d = chosen or _pick_decision(rec, camera, action_stride)
         label = labels[i] if labels and i < len(labels) else rec.path.stem
         if i:
             draw.line([(0, y0), (width, y0)], fill=(200, 200, 200), width=2)
@@ -201,17 +205,17 @@ def forecast_sheet(recordings, path: str | Path, *, camera: str = "top", scale: 
         if k == 0:
             done = "nothing of it was executed"
         else:
-            done = f"the robot executed its first {k} actions (frames t+1..t+{k})" + (
+            done = f"the robot executed its first {k} actions (frames t+1..t+{k * action_stride})" + (
                 ", then replanned: later frames follow the next decision's proposal" if k < 16 else "")
         note = (f"forecast: the {'approved' if k else 'last rejected'} proposal's decoded previews; "
                 f"real: what the camera saw; {done}")
         draw.text((pad, y0 + 24), note, fill=(80, 80, 80), font=f_small)
         yh = y0 + cap_h
         for c, off in enumerate((0, *CHECKPOINTS)):
-            draw.text((label_w + pad + c * (w + pad) + 2, yh), "t (now)" if off == 0 else f"t+{off}",
+            draw.text((label_w + pad + c * (w + pad) + 2, yh), "t (now)" if off == 0 else f"t+{off * action_stride}",
                       fill="black", font=f_small)
         rows = (("forecast", _settled_previews(rec, t, camera)),
-                ("real", {off: rec.frame(f"cameras/{camera}", t + off) for off in (0, *CHECKPOINTS)}))
+                ("real", {off: rec.frame(f"cameras/{camera}", t + off * action_stride) for off in (0, *CHECKPOINTS)}))
         for r, (name, frames) in enumerate(rows):
             y = yh + head_h + r * (h + pad)
             draw.text((pad, y + h // 2 - 8), name, fill="black", font=f_cap)
@@ -373,7 +377,8 @@ def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
     recordings = [out / sheet_protocol / e["recording"] for e in info["episodes"]]
     labels = [f"{sheet_protocol.upper() if sheet_protocol == 'pr' else sheet_protocol} · episode {e['index']} "
               f"(seed {e['seed']}, {'success' if e['success'] else e['termination']})" for e in info["episodes"]]
-    sheet = forecast_sheet(recordings, out / "forecast_vs_reality.png", camera=tuple(cameras)[0], labels=labels)
+    sheet = forecast_sheet(recordings, out / "forecast_vs_reality.png", camera=tuple(cameras)[0], labels=labels,
+                           action_stride=int(info.get("action_stride", 1)))
     plot = protocol_plot(infos, out / "protocols.png")
     wall = time.perf_counter() - t0
     seeds = info["seeds"]

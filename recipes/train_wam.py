@@ -69,6 +69,12 @@ class ModelConfig:
     dinov3_path: str | None = None       # paper preset: local DINOv3 ViT-B/16 directory
     use_state: bool = True               # proprioceptive state as a context token (the paper: False)
     state_eps: float = 0.01              # std floor of the state normalizer (some joints barely move)
+    # env steps per policy step S: history frames and the 16 target pairs are S frames apart, so a
+    # chunk spans 16*S env steps (0.32 s at S=1 and 50 Hz; 1.28 s at S=4). Saved in the policy
+    # checkpoint and read from it by everything that runs the policy. The paper's benchmarks run at
+    # 10-20 Hz with S=1 (LIBERO: 16 steps = 0.8 s); the paper preset keeps 1.
+    action_stride: int = 4
+    action_eps: float = 0.01             # std floor of the action normalizer (three joints have std ~1e-5)
     # extra HistoryEncoderConfig fields; 80 instruction tokens: the byte tokenizer spends one per byte
     # and the transfer_cube instructions are <= 76 bytes (the preset's 128 covers every task)
     history_overrides: dict = field(default_factory=lambda: {"max_instruction_tokens": 80})
@@ -79,6 +85,7 @@ class ModelConfig:
 class LossConfig:
     lambda_action: float = 1.0
     lambda_visual: float = 1.0
+    mask_padding: bool = False           # True: leave pairs past an episode's end out; False: learn the hold
 
 
 @dataclass
@@ -264,6 +271,7 @@ def model_batch(batch, cams, action_norm, latent_norms, device):
         td.set(("history", "features", c), batch.get(("history", "observation", "features", c)).float())
         td.set(("target", "latents", c), latent_norms[c].normalize(batch.get(("target", "observation", "latents", c))))
     td.set(("target", "action"), action_norm.normalize(batch.get(("target", "action"))))
+    td.set("action_is_pad", batch.get("action_is_pad"))
     state = batch.get(("history", "observation", "state"), None)
     if state is not None:  # the current state, in physical units (the encoder normalizes it)
         td.set(("observation", "state"), state[:, -1].float())
@@ -343,17 +351,19 @@ def evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm
     se, n, ps = 0.0, 0, {h: [] for h in (4, 8, 12, 16)}
     for i in range(0, len(pick), cfg.eval.batch_size):
         chunk = pick[i:i + cfg.eval.batch_size]
-        td = model_batch(val_sampler.make_batch(chunk), cams, action_norm, latent_norms, cfg.train.device)
+        batch = val_sampler.make_batch(chunk)
+        td = model_batch(batch, cams, action_norm, latent_norms, cfg.train.device)
         with training.autocast(cfg.train.device, cfg.train.bf16, cfg.train.sdpa_backend):
             out = sampler(encoder(td))
         se += float((out.get(("vla_action", "chunk")).float() - td.get(("target", "action"))).pow(2).sum())
         n += td.get(("target", "action")).numel()
         if not joint:
             continue
+        target_frames = batch.get(("target", "frame")).numpy()  # [b, T], clipped at the episode's end
         for c in cams:
             z = latent_norms[c].denormalize(out.get(("forecast", "latents", c)).float())  # [b, T, K, d]
             for j, (e, t) in enumerate(chunk):
-                truth = frames_source.gather(int(e), np.arange(t + 1, t + 17)).get(("observation", "image", c))
+                truth = frames_source.gather(int(e), target_frames[j]).get(("observation", "image", c))
                 pred = codec.decode(z[j].to(next(codec.parameters()).device)).cpu()  # [T, 3, S, S]
                 for h in ps:
                     ps[h].append(float(psnr(pred[h - 1:h], truth[h - 1:h].float() / 255.0)[0]))
@@ -372,6 +382,7 @@ def save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, s
     def write(partial: Path) -> None:
         save_policy(partial / "policy", history_encoder=encoder, flow=flow, codec=codec,
                     action_normalizer=action_norm, latent_normalizers=latent_norms,
+                    action_stride=cfg.model.action_stride,
                     extra={"dataset": dataset_info, "step": step, "train_config": config_to_dict(cfg)})
         torch.save({"step": step, "epoch": epoch, "batch_pos": batch_pos, "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "torch_rng": torch.get_rng_state(),
@@ -455,13 +466,13 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
         if rank != 0:
             feature_cache, latent_cache = open_caches()
     a, b, c = parse_allocation(cfg.model.allocation)
-    spec = WindowSpec(history=a + b + c, stride=1, horizon=flow.config.horizon)
+    spec = WindowSpec(history=a + b + c, stride=cfg.model.action_stride, horizon=flow.config.horizon)
     source = LatentWindowSource(feature_cache, latent_cache, ds)
     train_sampler = WindowSampler(source, spec, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
                                   episodes=split.train, drop_last=True)
     val_sampler = WindowSampler(source, spec, batch_size=cfg.eval.batch_size, shuffle=False,
                                 episodes=split.val) if split.val else None
-    action_norm = Normalizer().fit_from_source(source, "action", split.train)
+    action_norm = Normalizer(eps=cfg.model.action_eps).fit_from_source(source, "action", split.train)
     if encoder.config.state_dim:
         encoder.state_normalizer = Normalizer(eps=cfg.model.state_eps).fit_from_source(
             source, ("observation", "state"), split.train)
@@ -473,7 +484,8 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
                     "val_episode_indices": [int(e) for e in split.val]}
 
     loss_module = FlowMatchingLoss(flow, cameras=cams if flow.config.variant != "action_only" else None,
-                                   lambda_action=cfg.loss.lambda_action, lambda_visual=cfg.loss.lambda_visual)
+                                   lambda_action=cfg.loss.lambda_action, lambda_visual=cfg.loss.lambda_visual,
+                                   mask_padding=cfg.loss.mask_padding)
     wam = WAM(encoder, loss_module)
     params = trainable_parameters(wam)
     opt, sched = make_optimizer(params, cfg.optim, cfg.train.max_steps)
@@ -504,7 +516,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
         n_params = sum(p.numel() for p in params)
         print(f"dataset {ds.root}: {len(train_sampler.index)} train windows ({len(split.train)} episodes), "
               f"{len(val_sampler.index) if val_sampler else 0} held-out; cameras {list(cams)}; history "
-              f"{cfg.model.allocation} (N={spec.history}); variant {flow.config.variant}; "
+              f"{cfg.model.allocation} (N={spec.history}, action_stride {spec.stride}); variant {flow.config.variant}; "
               f"{n_params / 1e6:.2f} M trainable params; codec {fp}; {world} rank(s)")
     metrics_log = out / "metrics.jsonl"
     t0 = time.perf_counter()

@@ -1,16 +1,21 @@
 """Training windows over recorded episodes: which frames a window holds, and a batch sampler.
 
-Window semantics (paper, "Data Construction"). Windows advance by one recorded frame. A window
-is anchored at its *current frame* ``t`` of episode ``e`` (length ``T``) and holds
+Window semantics (paper, "Data Construction", with a policy time step). A window is anchored at its
+*current frame* ``t`` of episode ``e`` (length ``T``); with ``S = spec.stride`` (the policy's
+``action_stride``: env steps per policy step) and ``H = spec.horizon`` it holds
 
-* history: ``N = spec.history`` observations at frames ``t-(N-1)*s, ..., t-s, t``
-  (``s = spec.stride``); frames before the episode start repeat frame 0, and are flagged as padding;
-* targets: the ``H = spec.horizon`` actions ``a_t, ..., a_{t+H-1}`` and the ``H`` future
-  observations ``O_{t+1}, ..., O_{t+H}``.
+* history: ``N = spec.history`` observations at frames ``t-(N-1)*S, ..., t-S, t``; frames before
+  the episode start repeat frame 0 and are flagged (``("history", "pad")``);
+* targets: pair ``j = 0..H-1`` is the observation ``O_{t+S(j+1)}`` and the action that leads to it,
+  the command at the *end* of its ``S``-step interval, ``a_{t+S(j+1)-1}`` (for ``S = 1`` these are
+  the paper's ``a_t .. a_{t+H-1}`` and ``O_{t+1} .. O_{t+H}``).
 
-A window's targets must lie inside its episode, so ``t`` ranges over ``[0, T-1-H]`` and an episode
-has ``max(0, T - H)`` windows; episodes with ``T <= H`` have none and are reported (count and
-which), never dropped silently.
+Every recorded frame is a current frame (``t = 0 .. T-1``): targets past the episode's end repeat
+its last action and frame (the robot holds its final pose) and are flagged in ``action_is_pad``
+(LeRobot's name) ``[H]``: true where ``O_{t+S(j+1)}`` lies past the last recorded frame ``T-1``.
+A training loss either masks those pairs or learns the hold (``loss.mask_padding`` of
+``recipes/train_wam.py``). Episodes of length 0 have no window and are reported, never dropped
+silently.
 
 Data comes from a ``FrameSource`` (per-frame entries of one episode at given frames).
 ``DecodedFrameSource`` decodes a LeRobot dataset's videos; a memory-mapped feature cache
@@ -40,7 +45,8 @@ class WindowSpec:
 
     Args:
         history: number of observations in the history, current frame included (``N >= 1``).
-        stride: frames between consecutive history observations (``>= 1``).
+        stride: env steps per policy step (``S >= 1``): frames between consecutive history
+            observations and between consecutive targets (the policy's ``action_stride``).
         horizon: number of target actions and of target future observations (``H >= 1``).
     """
 
@@ -61,9 +67,14 @@ class WindowSpec:
         return np.maximum(raw, 0), raw < 0
 
     def target_frames(self, t: np.ndarray) -> np.ndarray:
-        """Frames of the target observations ``O_{t+1..t+H}`` [n, H]; the target actions are at
-        these frames minus one."""
-        return np.asarray(t, dtype=np.int64)[:, None] + np.arange(1, self.horizon + 1)
+        """Frames of the target observations ``O_{t+S(j+1)}``, j = 0..H-1 [n, H], unclipped; the
+        target actions are at these frames minus one."""
+        return np.asarray(t, dtype=np.int64)[:, None] + self.stride * np.arange(1, self.horizon + 1)
+
+    @property
+    def span(self) -> int:
+        """Env steps a full chunk of ``H`` policy steps covers (``S * H``)."""
+        return self.stride * self.horizon
 
 
 # --------------------------------------------------------------------------------- index
@@ -73,7 +84,7 @@ class WindowIndex:
 
     Args:
         pairs: int64 [n, 2] of (episode, t), sorted by episode then t.
-        skipped_episodes: episodes too short for any window (length <= horizon), sorted.
+        skipped_episodes: episodes without any frame (length 0), sorted.
     """
 
     pairs: np.ndarray
@@ -83,34 +94,32 @@ class WindowIndex:
         return len(self.pairs)
 
 
-def window_index(lengths: Sequence[int] | Mapping[int, int], spec: WindowSpec) -> WindowIndex:
-    """All windows of episodes with the given lengths.
+def window_index(lengths: Sequence[int] | Mapping[int, int], spec: WindowSpec | None = None) -> WindowIndex:
+    """All windows of episodes with the given lengths: every frame ``t = 0 .. T-1`` of every episode.
 
     Args:
         lengths: episode lengths, as a list (episode ``i`` has ``lengths[i]`` frames) or a dict
             ``{episode: length}`` (e.g. one split's episodes).
-        spec: the window shape; only ``horizon`` limits which frames can be current frames.
+        spec: the window shape (kept for the call's symmetry with the sampler; every frame is a
+            current frame whatever the shape, targets past the end are padded).
 
     Returns:
-        a ``WindowIndex``. Episodes too short for any window are listed in ``skipped_episodes``
-        and announced with a ``UserWarning`` (count, which episodes, their lengths).
+        a ``WindowIndex``. Empty episodes are listed in ``skipped_episodes`` and announced with a
+        ``UserWarning``.
     """
     items = sorted(lengths.items() if isinstance(lengths, Mapping) else enumerate(lengths))
     pairs, skipped = [], []
     for episode, length in items:
         if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 0:
             raise ValueError(f"episode {episode}: length must be an int >= 0, got {length!r}")
-        n = int(length) - spec.horizon
-        if n <= 0:
+        n = int(length)
+        if n == 0:
             skipped.append(int(episode))
             continue
         pairs.append(np.stack([np.full(n, episode, dtype=np.int64), np.arange(n, dtype=np.int64)], 1))
     if skipped:
-        by_length = dict(items)
-        msg = (f"{len(skipped)} of {len(items)} episodes are too short for a window with horizon "
-               f"{spec.horizon} (an episode needs at least {spec.horizon + 1} frames) and give no "
-               f"windows: " + ", ".join(f"{e} (length {by_length[e]})" for e in skipped))
-        warnings.warn(msg, stacklevel=2)
+        warnings.warn(f"{len(skipped)} of {len(items)} episodes have no frames and give no windows: "
+                      + ", ".join(str(e) for e in skipped), stacklevel=2)
     return WindowIndex(pairs=np.concatenate(pairs) if pairs else np.zeros((0, 2), dtype=np.int64),
                        skipped_episodes=skipped)
 
@@ -204,12 +213,14 @@ class WindowSampler:
     * ``("history", k)`` [B, N, ...] for every per-frame entry ``k`` of the source (``"action"``,
       ``("observation", ...)``); ``("history", "frame")`` int64 [B, N] the frames used (padding
       repeats frame 0) and ``("history", "pad")`` bool [B, N] true where the window reached before
-      frame 0. Note that the history's last action is ``a_t``, the first target action: a model
-      conditioned on history actions must not read it;
-    * ``("target", "action")`` [B, H, A] the actions ``a_t..a_{t+H-1}``, and
-      ``("target", "observation", ...)`` [B, H, ...] the observations ``O_{t+1}..O_{t+H}``;
-      ``("target", "frame")`` int64 [B, H] the observation frames ``t+1..t+H`` and
-      ``("target", "action_frame")`` int64 [B, H] the action frames ``t..t+H-1``;
+      frame 0. Note that the history's last action is ``a_t``, the first target action for
+      ``S = 1``: a model conditioned on history actions must not read it;
+    * ``("target", "action")`` [B, H, A] the actions ``a_{t+S(j+1)-1}``, and
+      ``("target", "observation", ...)`` [B, H, ...] the observations ``O_{t+S(j+1)}``;
+      ``("target", "frame")`` int64 [B, H] the observation frames and ``("target",
+      "action_frame")`` int64 [B, H] the action frames, both clipped to the last frame ``T-1``;
+    * ``"action_is_pad"`` bool [B, H]: true where the pair lies past the episode's end (its
+      targets repeat the last frame and action);
     * ``"episode"`` int64 [B], ``"frame"`` int64 [B] (the current frame ``t``), and
       ``"language_instruction"`` [B] (at frame ``t``) when the source provides it.
 
@@ -248,9 +259,8 @@ class WindowSampler:
         self.episodes = episodes
         self.index = window_index({e: source.lengths[e] for e in episodes}, spec)
         if len(self.index) == 0:
-            raise ValueError(f"no window fits in episodes {episodes} (lengths "
-                             f"{[source.lengths[e] for e in episodes]}): an episode needs at least "
-                             f"horizon + 1 = {spec.horizon + 1} frames")
+            raise ValueError(f"no window in episodes {episodes}: they have no frames (lengths "
+                             f"{[source.lengths[e] for e in episodes]})")
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -276,10 +286,14 @@ class WindowSampler:
             raise ValueError("make_batch needs at least one (episode, t) pair")
         episode, t = pairs[:, 0], pairs[:, 1]
         hist_frames, pad = self.spec.history_frames(t)      # [B, N]
-        target_frames = self.spec.target_frames(t)          # [B, H]
+        raw_targets = self.spec.target_frames(t)            # [B, H], unclipped
+        last = np.array([self.source.lengths[int(e)] - 1 for e in episode], dtype=np.int64)[:, None]
+        is_pad = raw_targets > last                          # past the episode's end
+        target_frames = np.minimum(raw_targets, last)       # O_{t+S(j+1)}, clipped
+        action_frames = np.minimum(raw_targets - 1, last)   # a_{t+S(j+1)-1}, clipped
         # one gather per episode of every frame its windows need; rows[b, j] = row of the
         # concatenated gathers holding (episode[b], frame j)
-        needed = np.concatenate([hist_frames, t[:, None], target_frames], 1)  # [B, N + 1 + H]
+        needed = np.concatenate([hist_frames, t[:, None], target_frames, action_frames], 1)  # [B, N+1+2H]
         parts, languages, rows, offset = [], [], np.empty_like(needed), 0
         for e in np.unique(episode):
             mask = episode == e
@@ -301,15 +315,17 @@ class WindowSampler:
         rows = torch.from_numpy(rows)
         history = frames_td[rows[:, :n_hist]]                        # [B, N]
         current = rows[:, n_hist]                                   # [B]
-        actions = frames_td.get("action")[torch.cat([current[:, None], rows[:, n_hist + 1:-1]], 1)]
+        obs_rows, act_rows = rows[:, n_hist + 1:n_hist + 1 + h], rows[:, n_hist + 1 + h:]
+        actions = frames_td.get("action")[act_rows]                 # [B, H, A]
         history.set("frame", torch.from_numpy(hist_frames))
         history.set("pad", torch.from_numpy(pad))
-        target = (frames_td.select("observation")[rows[:, n_hist + 1:]]  # [B, H]: O_{t+1..t+H}
+        target = (frames_td.select("observation")[obs_rows]           # [B, H]: O_{t+S(j+1)}
                   if "observation" in frames_td.keys() else TensorDict({}, batch_size=[len(pairs), h]))
-        target.set("action", actions)                               # [B, H, A]: a_{t..t+H-1}
+        target.set("action", actions)                               # [B, H, A]: a_{t+S(j+1)-1}
         target.set("frame", torch.from_numpy(target_frames))
-        target.set("action_frame", torch.from_numpy(target_frames - 1))
+        target.set("action_frame", torch.from_numpy(action_frames))
         batch = TensorDict({"history": history, "target": target,
+                            "action_is_pad": torch.from_numpy(is_pad),
                             "episode": torch.from_numpy(episode.copy()),
                             "frame": torch.from_numpy(t.copy())}, batch_size=[len(pairs)])
         if languages:

@@ -188,3 +188,55 @@ def test_wrong_chunk_shape_is_a_recorded_fault(env2):
     d = ex.actor.log.get(int(td["pr", "decision"][0, 0]))
     assert d.aborted and d.faults == 4
     assert "(1, 16, 14)" in d.exception and "(1, 8, 14)" in d.exception
+
+
+# ------------------------------------------------------------------ the policy's time step
+class StridedHoldProposer(HoldProposer):
+    """A HoldProposer whose chunks are 16 commands ``action_stride`` env steps apart."""
+
+    def __init__(self, action_stride, **kw):
+        super().__init__(**kw)
+        self.action_stride = action_stride
+
+
+@pytest.mark.parametrize("protocol, h", [("full", 16), ("fixed12", 12), ("fixed6", 6)])
+def test_fixed_horizons_count_policy_steps_at_a_stride(protocol, h):
+    stride = 2
+    env = hold_env(2, action_stride=stride)
+    try:
+        prop = StridedHoldProposer(stride)
+        ex = make_executor(prop, protocol, action_dim=14, cameras=CAMS)
+        assert ex.actor.action_stride == stride and ex.n_steps == 16 * stride
+        td = env.rollout(64, ex, break_when_any_done=False)
+    finally:
+        env.close()
+    assert _decision_steps(td) == list(range(0, 64, h * stride))  # h policy steps = h*S env steps
+    assert (td["approved_k"] == h).all()  # k stays in policy steps
+
+
+def test_pr_k_is_in_policy_steps_and_the_env_runs_the_interpolated_commands():
+    from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
+
+    stride = 3
+    env = hold_env(1, action_stride=stride)
+    try:
+        prop = StridedHoldProposer(stride)
+        ex = make_executor(prop, "pr", action_dim=14, reviewer=TableReviewer({1: 4, 2: 8}, 16), cameras=CAMS)
+        td = env.rollout(60, ex, break_when_any_done=False)
+    finally:
+        env.close()
+    # k=4 policy steps -> 12 env steps, then k=8 -> 24, then 16 -> 48
+    assert _decision_steps(td, 0) == [0, 12, 36]
+    chunks = {p["n"]: p["chunk"] for p in prop.proposals}
+    for start, n, k in ((0, 1, 4), (12, 2, 8)):
+        last = td[LAST_COMMAND_KEY][0, start][None]  # the command executed just before the decision
+        want = expand_commands(chunks[n][None], last, stride)[0, :k * stride]
+        torch.testing.assert_close(td["action"][0, start:start + k * stride], want)
+        torch.testing.assert_close(td["action"][0, start + stride - 1], chunks[n][0])  # c_0 at the end of interval 0
+    # at the episode's start the last command is the start pose (the joint state)
+    torch.testing.assert_close(td[LAST_COMMAND_KEY][0, 0], td["observation", "state"][0, 0])
+
+
+def test_an_explicit_stride_must_agree_with_the_proposers():
+    with pytest.raises(ValueError, match="trained at action_stride 4, got 2"):
+        make_executor(StridedHoldProposer(4), "full", action_dim=14, cameras=CAMS, action_stride=2)

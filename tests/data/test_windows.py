@@ -63,21 +63,24 @@ def test_history_pads_start_with_frame_zero_and_strides():
     frames, pad = spec.history_frames(np.array([0, 1, 3, 7]))
     np.testing.assert_array_equal(frames, [[0, 0, 0], [0, 0, 1], [0, 1, 3], [3, 5, 7]])
     np.testing.assert_array_equal(pad, [[1, 1, 0], [1, 1, 0], [1, 0, 0], [0, 0, 0]])
-    np.testing.assert_array_equal(spec.target_frames(np.array([0, 7])), [[1, 2, 3, 4], [8, 9, 10, 11]])
+    # targets S apart: O_{t+S(j+1)}
+    np.testing.assert_array_equal(spec.target_frames(np.array([0, 7])), [[2, 4, 6, 8], [9, 11, 13, 15]])
+    assert WindowSpec(stride=4, horizon=16).span == 64
+    np.testing.assert_array_equal(WindowSpec(horizon=3).target_frames(np.array([5])), [[6, 7, 8]])
 
 
-def test_window_index_excludes_windows_past_the_end_and_reports_short_episodes():
+def test_window_index_makes_every_frame_a_current_frame_and_reports_empty_episodes():
     spec = WindowSpec(history=2, horizon=5)
-    with pytest.warns(UserWarning, match=r"1 of 4 episodes .* 2 \(length 5\)"):
-        index = window_index([8, 6, 5, 7], spec)
+    with pytest.warns(UserWarning, match=r"1 of 4 episodes have no frames .*: 2"):
+        index = window_index([3, 2, 0, 1], spec)
     assert index.skipped_episodes == [2]
-    # t in [0, T-1-H]: T=8 -> 0..2, T=6 -> only 0 (the smallest usable episode), T=7 -> 0..1
-    np.testing.assert_array_equal(index.pairs, [[0, 0], [0, 1], [0, 2], [1, 0], [3, 0], [3, 1]])
+    # t = 0 .. T-1 whatever the horizon (targets past the end are padded by the sampler)
+    np.testing.assert_array_equal(index.pairs, [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [3, 0]])
     assert index.pairs.dtype == np.int64 and len(index) == 6
 
 
 def test_window_index_from_dict_keeps_episode_ids(recwarn):
-    index = window_index({7: 3, 2: 4}, WindowSpec(horizon=2))
+    index = window_index({7: 1, 2: 2}, WindowSpec(horizon=2))
     np.testing.assert_array_equal(index.pairs, [[2, 0], [2, 1], [7, 0]])
     assert index.skipped_episodes == [] and not recwarn.list
 
@@ -126,12 +129,12 @@ def test_decoded_source_errors(video_ds):
 def test_sampler_batches_hold_the_windows_exactly(video_ds):
     spec = WindowSpec(history=4, stride=3, horizon=6)
     source = DecodedFrameSource(video_ds, cache_size=3)
-    with pytest.warns(UserWarning, match=r"2 \(length 6\)"):
-        sampler = WindowSampler(source, spec, batch_size=8, shuffle=False)
-    assert sampler.index.skipped_episodes == [2]
-    n = (20 - 6) + (30 - 6)
+    sampler = WindowSampler(source, spec, batch_size=8, shuffle=False)
+    assert sampler.index.skipped_episodes == []
+    lengths = {0: 20, 1: 30, 2: 6}
+    n = sum(lengths.values())
     assert len(sampler) == -(-n // 8)
-    episodes = {e: video_ds.episode(e) for e in (0, 1)}
+    episodes = {e: video_ds.episode(e) for e in (0, 1, 2)}
     seen = []
     for batch in sampler:
         b = batch.batch_size[0]
@@ -145,14 +148,17 @@ def test_sampler_batches_hold_the_windows_exactly(video_ds):
             e, t = int(batch["episode"][i]), int(batch["frame"][i])
             seen.append((e, t))
             hist = np.maximum(t + 3 * np.arange(-3, 1), 0)
-            fut = t + np.arange(1, 7)
+            raw = t + 3 * np.arange(1, 7)              # O_{t+3(j+1)}
+            last = lengths[e] - 1
+            fut, act = np.minimum(raw, last), np.minimum(raw - 1, last)   # clipped at the end
+            np.testing.assert_array_equal(batch["action_is_pad"][i], raw > last)
             np.testing.assert_array_equal(batch["history", "frame"][i], hist)
             np.testing.assert_array_equal(batch["history", "pad"][i], t + 3 * np.arange(-3, 1) < 0)
             np.testing.assert_array_equal(batch["history", "observation", "state"][i, :, :2],
                                           np.stack([np.full(4, e), hist], 1))
             np.testing.assert_array_equal(batch["target", "action"][i, :, :3],
-                                          np.stack([np.full(6, e), fut - 1, np.ones(6)], 1))
-            np.testing.assert_array_equal(batch["target", "action_frame"][i], fut - 1)
+                                          np.stack([np.full(6, e), act, np.ones(6)], 1))
+            np.testing.assert_array_equal(batch["target", "action_frame"][i], act)
             np.testing.assert_array_equal(batch["target", "frame"][i], fut)
             np.testing.assert_array_equal(batch["target", "observation", "state"][i, :, :2],
                                           np.stack([np.full(6, e), fut], 1))
@@ -160,8 +166,8 @@ def test_sampler_batches_hold_the_windows_exactly(video_ds):
             assert torch.equal(batch["history", "observation", "image", CAM][i], images[hist])
             assert torch.equal(batch["target", "observation", "image", CAM][i], images[fut])
         assert batch.get("language_instruction").tolist() == [f"task {e}" for e in batch["episode"].tolist()]
-    # one epoch visits every window once; the last window of an episode ends on its last frame
-    assert seen == [(0, t) for t in range(14)] + [(1, t) for t in range(24)]
+    # one epoch visits every window once: every frame is a current frame
+    assert seen == [(e, t) for e in (0, 1, 2) for t in range(lengths[e])]
 
 
 def test_sampler_is_deterministic_and_reshuffles_each_epoch(plain_ds):
@@ -182,7 +188,7 @@ def test_sampler_is_deterministic_and_reshuffles_each_epoch(plain_ds):
     c.set_epoch(1)
     assert all(torch.equal(x, y) for x, y in zip(a1, epoch(c)))
     # every epoch is a permutation of all windows
-    n = sum(length - 4 for length in (12, 25, 9, 16))
+    n = sum((12, 25, 9, 16))
     assert len(a0) == len(a) == -(-n // 5)
     for pairs in (a0, a1):
         flat = torch.cat(pairs)
@@ -193,7 +199,7 @@ def test_sampler_drop_last_and_episode_restriction(plain_ds):
     source = DecodedFrameSource(plain_ds, decode_video=False)
     spec = WindowSpec(history=2, horizon=4)
     sampler = WindowSampler(source, spec, batch_size=4, drop_last=True, episodes=[1, 3])
-    n = (25 - 4) + (16 - 4)
+    n = 25 + 16
     assert len(sampler) == n // 4
     batches = list(sampler)
     assert len(batches) == n // 4 and all(b.batch_size == (4,) for b in batches)
@@ -212,6 +218,13 @@ def test_sampler_errors(plain_ds):
         WindowSampler(source, spec, batch_size=2, episodes=[0, 1])
     with pytest.raises(TypeError, match="FrameSource"):
         WindowSampler({0: 10}, spec, batch_size=2)
-    with pytest.warns(UserWarning, match="2 of 2 episodes"), \
-            pytest.raises(ValueError, match=r"no window fits .* horizon \+ 1 = 13 frames"):
-        WindowSampler(source, WindowSpec(horizon=12), batch_size=2)
+
+    class Empty:
+        lengths = {0: 0}
+
+        def gather(self, episode, frames):
+            raise AssertionError("never gathered")
+
+    with pytest.warns(UserWarning, match="1 of 1 episodes have no frames"), \
+            pytest.raises(ValueError, match=r"no window in episodes \[0\]: they have no frames"):
+        WindowSampler(Empty(), WindowSpec(horizon=12), batch_size=2)

@@ -82,12 +82,13 @@ class PlayedEpisodes:
                            "action": torch.zeros(len(frames), 1)}, batch_size=[len(frames)])
 
 
-def assert_buffer_is_window_history(rollout, num_frames):
+def assert_buffer_is_window_history(rollout, num_frames, stride=1):
     """For every (episode, t) with a window, the env's buffer at that step == the sampler's history."""
     source = PlayedEpisodes(rollout)
-    sampler = WindowSampler(source, WindowSpec(history=num_frames, stride=1, horizon=1), batch_size=1,
+    sampler = WindowSampler(source, WindowSpec(history=num_frames, stride=stride, horizon=1), batch_size=1,
                             shuffle=False)
     pairs = sampler.index.pairs
+    pairs = pairs[pairs[:, 1] < np.array([source.lengths[e] for e in pairs[:, 0]]) - 1]  # frames the env played
     batch = sampler.make_batch(pairs)
     assert len(pairs) == rollout.numel()  # one window per step played
     for i, (e, t) in enumerate(pairs.tolist()):
@@ -99,6 +100,27 @@ def assert_buffer_is_window_history(rollout, num_frames):
             f"sub-env {env}, step {step} (episode frame {t}): buffer frames "
             f"{buffer[:, :, 0, 0].tolist()} != window frames {window[:, :, 0, 0].tolist()}")
     return source
+
+
+@pytest.mark.parametrize("stride", [2, 3])
+def test_strided_history_buffer_equals_training_windows_across_resets_and_partial_resets(stride):
+    """With action_stride S the buffer holds every S-th frame (t-(N-1)S .. t), as WindowSpec(stride=S)
+    does: sub-env 0 ends every 5 steps, sub-env 1 every 11."""
+    n = 4
+    env = TransformedEnv(SerialEnv(2, [functools.partial(CountingEnv, 0, 5), functools.partial(CountingEnv, 1, 11)]),
+                         history_transform((CAM,), n, stride=stride))
+    try:
+        assert env.observation_spec[HISTORY].shape == (2, n, 3, 2, 2)
+        td = env.rollout(24, break_when_any_done=False)
+    finally:
+        env.close()
+    done = td.get(("next", "done")).squeeze(-1)
+    assert (done[0] & ~done[1]).any(), "the rollout must reset one sub-env while the other continues"
+    assert td.get(HISTORY).shape == (2, 24, n, 3, 2, 2)
+    assert_buffer_is_window_history(td, n, stride)
+    steps = td.get(HISTORY)[..., 2, 0, 0]  # the step channel of each buffered frame
+    assert steps[1, 9].tolist() == [max(9 - stride * k, 0) for k in (3, 2, 1, 0)]
+    assert steps[0, 5].tolist() == [0, 0, 0, 0]  # sub-env 0's second episode starts afresh
 
 
 def test_history_buffer_equals_training_windows_across_partial_resets():
