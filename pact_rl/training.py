@@ -18,7 +18,55 @@ from pathlib import Path
 import torch
 
 __all__ = ["config_from_dict", "apply_override", "warmup_cosine", "autocast", "checkpoint_dir",
-           "latest_checkpoint", "commit_checkpoint"]
+           "latest_checkpoint", "commit_checkpoint", "RECORD_BASE", "portable_path", "recorded_path",
+           "portable_command", "machine_record"]
+
+
+# ----------------------------------------------------------------------------------------- records
+# Records (run.json, policy.json, a shipped record.json) hold no absolute local path: paths are
+# relative to RECORD_BASE — the repository (the checkout this package runs from), else the working
+# directory — and the data they name is identified by its fingerprint.
+_REPO = Path(__file__).resolve().parents[1]
+RECORD_BASE = _REPO if (_REPO / "pyproject.toml").is_file() else None
+
+
+def _base() -> Path:
+    return RECORD_BASE if RECORD_BASE is not None else Path.cwd()
+
+
+def portable_path(path) -> str | None:
+    """``path`` as a record keeps it: relative to :data:`RECORD_BASE` (``../`` steps where it lies
+    outside); ``None`` stays ``None``."""
+    if path is None:
+        return None
+    return os.path.relpath(Path(path).resolve(), _base())
+
+
+def recorded_path(path) -> Path | None:
+    """The path a record's :func:`portable_path` names (absolute paths of older records pass through)."""
+    return None if path is None else (_base() / path).resolve()
+
+
+def portable_command(argv: list[str]) -> list[str]:
+    """A command line for a record: the interpreter as ``python``, absolute paths made portable."""
+    out = []
+    for i, a in enumerate(argv):
+        if i == 0 and Path(a).name.startswith("python"):
+            out.append("python")
+        elif os.path.isabs(a):
+            out.append(portable_path(a))
+        else:
+            out.append(a)
+    return out
+
+
+def machine_record() -> dict:
+    """What a timing in a record ran on: cores, torch and its threads, the CPU, Python."""
+    import platform
+
+    return {"cpu_count": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "machine": platform.machine(), "processor": platform.processor() or None,
+            "python": platform.python_version(), "host": platform.node()}
 
 
 # ----------------------------------------------------------------------------------------- config

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from pact_rl import pretrained
 from pact_rl.pretrained.export import policy_dir
+from pact_rl.training import portable_path, recorded_path
 
 EVAL_FIELDS = ("episodes", "successes", "success_rate", "wilson_95", "mean_approved_horizon",
                "proposals_per_decision", "technical_faults")
@@ -44,14 +45,15 @@ def evaluation_summary(eval_info: dict, source: str | None = None) -> dict:
     reviewer = eval_info.get("reviewer")
     return {**{k: cfg.get(k) for k in CONFIG_FIELDS if k in cfg}, **{k: agg.get(k) for k in EVAL_FIELDS},
             "seeds": [min(seeds), max(seeds)] if seeds else None,
+            "action_stride": eval_info.get("action_stride", 1),
             "reviewer": None if reviewer is None else reviewer.get("name") or reviewer.get("class"),
-            "privileged": eval_info.get("privileged"), "source": source}
+            "privileged": eval_info.get("privileged"), "source": None if source is None else portable_path(source)}
 
 
 def dataset_seeds(dataset: dict | None) -> dict:
     """``{"env", "episode_seeds"}`` from the dataset's ``meta/pact_rl.json`` (``{}`` if unreadable)."""
     root = (dataset or {}).get("root")
-    meta = Path(root) / "meta" / "pact_rl.json" if root else None
+    meta = recorded_path(root) / "meta" / "pact_rl.json" if root else None
     if meta is None or not meta.is_file():
         return {}
     sim = json.loads(meta.read_text())
@@ -104,9 +106,8 @@ def update(args) -> Path:
     record = json.loads(record_file.read_text())
     evals = [e for e in (record.get("evaluation") or [])]
     for f in args.eval_info:
-        src = str(Path(f).resolve())
-        entry = evaluation_summary(json.loads(Path(f).read_text()), src)
-        evals = [e for e in evals if e.get("source") != src] + [entry]
+        entry = evaluation_summary(json.loads(Path(f).read_text()), f)  # its source portable
+        evals = [e for e in evals if e.get("source") not in (entry["source"], str(Path(f).resolve()))] + [entry]
     record["evaluation"] = evals or None
     if args.reviewer:
         from pact_rl.modules.learned_reviewer import load_reviewer

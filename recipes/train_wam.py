@@ -311,8 +311,9 @@ def evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source
 
 def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict) -> dict:
     """What reproduces a run: the command, the resolved config, the dataset and codec fingerprints,
-    the git commit (and whether the tree had uncommitted changes), torch and host."""
-    import platform
+    the git commit (and whether the tree had uncommitted changes) and the machine; no absolute
+    local path (``pact_rl.training.portable_path``). ``elapsed_s`` / ``steps`` are filled in as
+    the invocation goes (:func:`update_run_record`)."""
     import subprocess
     import sys
 
@@ -323,11 +324,33 @@ def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict) -> dict:
         except (OSError, subprocess.SubprocessError):
             return ""
 
-    return {"command": [sys.executable, *(sys.argv if argv is None else [__file__, *argv])],
-            "config": config_to_dict(cfg), "dataset": dataset_info, "commit": git("rev-parse", "HEAD") or None,
-            "dirty": bool(git("status", "--porcelain", "--untracked-files=no")), "torch": torch.__version__,
-            "threads": torch.get_num_threads(), "host": platform.node(),
-            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    config = recorded_config(cfg)
+    command = training.portable_command([sys.executable, *(sys.argv if argv is None else [__file__, *argv])])
+    return {"command": command, "config": config, "dataset": dataset_info, "commit": git("rev-parse", "HEAD") or None,
+            "dirty": bool(git("status", "--porcelain", "--untracked-files=no")), **training.machine_record(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "elapsed_s": 0.0, "steps": 0, "finished": False}
+
+
+def recorded_config(cfg: "TrainWAMConfig") -> dict:
+    """The config as records keep it: its paths portable (``pact_rl.training.portable_path``)."""
+    config = config_to_dict(cfg)
+    config["out"] = training.portable_path(cfg.out)
+    for sec, name in (("data", "root"), ("data", "cache_root"), ("model", "codec"), ("model", "qwen_path"),
+                      ("model", "dinov3_path")):
+        config[sec][name] = training.portable_path(config[sec][name])
+    return config
+
+
+def update_run_record(out: Path, *, elapsed_s: float, step: int, finished: bool = False) -> None:
+    """Write this invocation's wall time so far (``elapsed_s``, training loop only) and the step it
+    reached into the last entry of ``<out>/run.json``."""
+    record_file = out / "run.json"
+    runs = json.loads(record_file.read_text())["runs"]
+    runs[-1].update(elapsed_s=round(float(elapsed_s), 3), steps=int(step), finished=bool(finished))
+    from pact_rl.modules.checkpoint import atomic_write
+
+    atomic_write(record_file, lambda p: p.write_text(json.dumps({"runs": runs}, indent=2) + "\n"))
+
 
 @torch.no_grad()
 def evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm, latent_norms,
@@ -383,7 +406,7 @@ def save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, s
         save_policy(partial / "policy", history_encoder=encoder, flow=flow, codec=codec,
                     action_normalizer=action_norm, latent_normalizers=latent_norms,
                     action_stride=cfg.model.action_stride,
-                    extra={"dataset": dataset_info, "step": step, "train_config": config_to_dict(cfg)})
+                    extra={"dataset": dataset_info, "step": step, "train_config": recorded_config(cfg)})
         torch.save({"step": step, "epoch": epoch, "batch_pos": batch_pos, "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "torch_rng": torch.get_rng_state(),
                     "numpy_rng": np.random.get_state()}, partial / "train_state.pt")
@@ -478,7 +501,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
             source, ("observation", "state"), split.train)
     latent_norms = {c: Normalizer().fit_from_source(source, ("observation", "latents", c), split.train) for c in cams}
     frames_source = DecodedFrameSource(ds, split.val) if split.val else None
-    dataset_info = {"root": str(Path(ds.root).resolve()), "episodes": ds.num_episodes,
+    dataset_info = {"root": training.portable_path(ds.root), "episodes": ds.num_episodes,
                     "train_episodes": len(split.train), "val_episodes": len(split.val),
                     "codec_fingerprint": fp, "fingerprint": dataset_fingerprint(ds), "train_episode_indices": [int(e) for e in split.train],
                     "val_episode_indices": [int(e) for e in split.val]}
@@ -563,6 +586,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
                 t_ckpt = time.perf_counter()
                 ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched,
                                        step, epoch, batch_pos + 1, dataset_info)
+                update_run_record(out, elapsed_s=time.perf_counter() - t0, step=step)
             if rank == 0 and (val_sampler or cfg.eval.train_windows) and cfg.eval.every \
                     and step % cfg.eval.every == 0 and not stop:
                 evals = evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source, cams,
@@ -583,6 +607,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     if rank == 0:
         ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch,
                                batch_pos + 1, dataset_info)
+        update_run_record(out, elapsed_s=elapsed, step=step, finished=True)
         if val_sampler or cfg.eval.train_windows:
             evals = evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source, cams,
                                  action_norm, latent_norms, cfg)

@@ -54,7 +54,7 @@ def ckpt(tmp_path_factory):
             p.add_(0.05 * torch.randn(p.shape, generator=g))
     step = tmp_path_factory.mktemp("run") / "checkpoints" / "step-00000001"
     save_policy(step / "policy", history_encoder=enc, flow=flow, codec=codec, action_normalizer=_normalizer(14, g),
-                latent_normalizers={"top": _normalizer(16, g)},
+                latent_normalizers={"top": _normalizer(16, g)}, action_stride=3,
                 extra={"step": 1, "dataset": {"episodes": 2, "train_episodes": 2, "val_episodes": 0},
                        "train_config": {"model": {"preset": "tiny", "variant": "joint"}}})
     torch.save({"step": 1}, step / "train_state.pt")
@@ -115,6 +115,14 @@ def test_export_holds_safetensors_and_json_only_and_the_codec_once(ckpt, shipped
     assert record["commit"] == RECORD["commit"] and record["evaluation"] == RECORD["evaluation"]
     assert record["step"] == 1 and record["dataset"]["episodes"] == 2 and record["train_config"]["model"]
     assert record["export"]["weights_dtype"] == "float32"
+    # the policy's time step travels into the shipped folder and back out of load
+    assert meta["action_stride"] == 3 and pretrained.load(NAME, root=shipped).action_stride == 3
+    # no absolute local path in the shipped record (the export's source is relative to the repository)
+    from pact_rl.training import recorded_path
+
+    texts = [v for v in json.dumps(record).split('"') if v.startswith("/")]
+    assert not texts, texts
+    assert recorded_path(record["export"]["source"]) == (ckpt / "policy").resolve()
 
 
 def test_tampered_codec_is_a_fingerprint_error(shipped, tmp_path):

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+from pact_rl.training import recorded_path
+
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 # a very small model at the test dataset's 32 px (one LM layer, one flow layer, 3 history frames)
@@ -161,6 +163,24 @@ def test_run_record_per_invocation(train_wam, setup, tmp_path):
         assert "commit" in r and "dirty" in r
         assert r["dataset"]["fingerprint"] == fp and r["dataset"]["codec_fingerprint"] == codec_fp
         assert r["dataset"]["train_episode_indices"] and r["dataset"]["val_episode_indices"]
+        # each invocation's wall time and the machine are read from the record, not from a note
+        assert r["finished"] and r["elapsed_s"] > 0 and r["steps"] == r["config"]["train"]["max_steps"]
+        assert r["cpu_count"] == os.cpu_count() and r["torch"] == torch.__version__ and r["threads"] >= 1
+    # no absolute local path anywhere in run.json or the checkpoint's policy.json; the recorded
+    # dataset root still names the dataset
+    policy_json = json.loads(next((out / "checkpoints").glob("step-*/policy/policy.json")).read_text())
+    for record in (runs, policy_json):
+        assert not _absolute_paths(record), _absolute_paths(record)
+    assert recorded_path(runs[0]["dataset"]["root"]) == (setup / "ds").resolve()
+
+
+def _absolute_paths(value, where="") -> list[str]:
+    """Every string in a JSON value that is an absolute path (with where it sits)."""
+    if isinstance(value, dict):
+        return [p for k, v in value.items() for p in _absolute_paths(v, f"{where}.{k}")]
+    if isinstance(value, list):
+        return [p for i, v in enumerate(value) for p in _absolute_paths(v, f"{where}[{i}]")]
+    return [f"{where}: {value}"] if isinstance(value, str) and os.path.isabs(value) else []
 
 
 # the learning run: TINY with a 3-frame, 12-token history (3 frames at 4 tokens) and the instruction cut
@@ -176,19 +196,22 @@ LEARN = ["--max-steps", "600", "--set", "model.allocation=3:0:0",
 
 def _mean_prediction_mse(policy_dir: Path, windows: int) -> float:
     """The normalized action MSE of predicting the train mean (0 in normalized units) on the training
-    windows that ``train_action_mse`` scores (``windows`` evenly spaced over the train episodes)."""
+    windows that ``train_action_mse`` scores (``windows`` evenly spaced over the train episodes'
+    windows, at the checkpoint's action_stride)."""
     from pact_rl.data.lerobot import open_dataset
     from pact_rl.data.normalizers import Normalizer
+    from pact_rl.data.windows import DecodedFrameSource, WindowSampler, WindowSpec
 
     meta = json.loads((policy_dir / "policy.json").read_text())
     norm = Normalizer.load(policy_dir / "normalizers" / "action.json")
-    ds, horizon = open_dataset(meta["dataset"]["root"]), meta["horizon"]
-    chunks = []
-    for e in sorted(meta["dataset"]["train_episode_indices"]):
-        actions = ds.episode(e, decode_video=False).get("action")
-        chunks += [actions[t:t + horizon] for t in range(len(actions) - horizon)]
-    pick = np.linspace(0, len(chunks) - 1, min(windows, len(chunks))).round().astype(int)
-    return float(norm.normalize(torch.stack([chunks[i] for i in pick]).double()).pow(2).mean())
+    ds = open_dataset(recorded_path(meta["dataset"]["root"]))
+    spec = WindowSpec(history=1, stride=meta["action_stride"], horizon=meta["horizon"])
+    sampler = WindowSampler(DecodedFrameSource(ds, decode_video=False), spec, batch_size=1, shuffle=False,
+                            episodes=meta["dataset"]["train_episode_indices"])
+    pairs = sampler.index.pairs
+    pick = pairs[np.linspace(0, len(pairs) - 1, min(windows, len(pairs))).round().astype(int)]
+    targets = sampler.make_batch(pick).get(("target", "action"))
+    return float(norm.normalize(targets.double()).pow(2).mean())
 
 
 def test_model_learns_training_windows(train_wam, setup, tmp_path):
@@ -287,7 +310,7 @@ def test_policy_actions_are_in_physical_units(trained):
 
     policy = load_policy(trained, steps=2, generator=torch.Generator().manual_seed(0))
     meta = policy.metadata["dataset"]
-    ds = open_dataset(meta["root"])
+    ds = open_dataset(recorded_path(meta["root"]))
     actions = torch.cat([ds.episode(e, decode_video=False).get("action") for e in meta["train_episode_indices"]])
     stats = policy.sampler.action_normalizer.stats
     mean, std = stats["mean"].float(), stats["std"].float()

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from pact_rl.pretrained import MAX_BYTES, NAME_PATTERN, PRETRAINED_FORMAT, check_files, load, weights_digest
+from pact_rl.training import portable_path
 
 __all__ = ["export_pretrained", "action_difference", "check_bf16", "example_inputs", "round_bf16_", "policy_dir"]
 
@@ -147,6 +148,7 @@ def export_pretrained(checkpoint_dir: str | os.PathLike, name: str, out_root: st
             Normalizer.load(f).save(partial / "normalizers" / f.name)
         meta = {"format": PRETRAINED_FORMAT, "name": name,
                 **{k: src_meta[k] for k in ("cameras", "allocation", "variant", "action_dim", "horizon")},
+                "action_stride": int(src_meta.get("action_stride", 1)),
                 "step": src_meta.get("step"), "weights_dtype": "bfloat16" if bf16 else "float32",
                 "codec": "history" if shared else "codec", **fingerprints,
                 "trained_codec_fingerprint": trained_codec, "trained_flow_fingerprint": trained_flow}
@@ -154,7 +156,7 @@ def export_pretrained(checkpoint_dir: str | os.PathLike, name: str, out_root: st
         size = check_files(partial)
         rec = {**{k: src_meta.get(k) for k in ("train_config", "step", "dataset")}, "commit": None,
                "evaluation": None, **record}
-        rec["export"] = {"source": str(src.resolve()), "weights_dtype": meta["weights_dtype"],
+        rec["export"] = {"source": portable_path(src), "weights_dtype": meta["weights_dtype"],
                          "codec_stored_in": "history/model.safetensors" if shared else "codec.safetensors",
                          "weights_bytes": size, **fingerprints,
                          "exported": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
