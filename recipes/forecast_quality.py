@@ -7,7 +7,9 @@ seed + 1, ...``. At ``decisions_per_episode`` decision points spread over the ep
 ``ceil(max_steps / 16)`` decisions an episode can have) the proposal (actions + decoded previews)
 is measured: a private simulator (:class:`~pact_rl.envs.replay.SimReplayer`) is restored to the
 decision point from the env's ``("sim", ...)`` state and executes the proposed actions; the frame
-after executing ``h`` actions is the reality that forecast index ``h - 1`` (``O_{t+h}``) predicts.
+after executing ``h`` policy steps (``h·S`` env commands for a policy with ``action_stride`` S, the
+16 commands expanded as the executors do, ``pact_rl.envs.commands``) is the reality that forecast
+index ``h - 1`` (``O_{t+hS}``) predicts.
 The replay runs past the env's step limit (never truncated) and stops where the task ends the
 episode (success or divergence), so late horizons may have fewer samples (``n`` per horizon).
 The env then executes the same chunk; its frames must equal the replay's bit for bit, which the
@@ -73,6 +75,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
 
 FORMAT = "pact_rl.forecast_quality/1"
 PSNR_CAP_DB = 100.0
@@ -235,30 +239,42 @@ def make_env(cfg: ForecastQualityConfig, policy, action_mode: str, seed: int):
 
     from pact_rl.envs import make_env as make_task_env
 
+    from torchrl.envs import Compose
+
+    from pact_rl.envs.commands import LastCommand, initial_command_key
+
     env = make_task_env(cfg.task, variant=cfg.variant, cameras=policy.cameras,
                         image_size=policy.history_encoder.config.image_size, action_mode=action_mode, seed=seed,
                         max_steps=cfg.max_steps, sim_state=True)
-    return TransformedEnv(env, policy.history_transform())
+    return TransformedEnv(env, Compose(LastCommand(policy.action_dim, init_key=initial_command_key(action_mode)),
+                                       policy.history_transform()))
 
 
 # ------------------------------------------------------------------------------------ one decision
 @dataclass
 class Replay:
-    """What the proposed actions did: the decision-time frame, the frames after each executed
-    action (``[n, S, S, 3]`` uint8, ``n <= T``) and the object boxes in them, per camera."""
+    """What the proposed actions did: the decision-time frame, the frames after each executed env
+    command (``[n, S, S, 3]`` uint8, ``n <= T·stride``) and the object boxes in them, per camera;
+    ``stride`` env commands per policy step, so checkpoint h is frame ``h·stride - 1``."""
 
     now: dict
     real: dict
     boxes: dict = field(default_factory=dict)
+    stride: int = 1
 
     @property
     def length(self) -> int:
         return len(next(iter(self.real.values())))
 
+    def index(self, h: int) -> int:
+        """The frame of ``real`` after ``h`` policy steps."""
+        return h * self.stride - 1
 
-def replay_proposal(replayer, td, actions: np.ndarray, cameras, bodies, margin: int) -> Replay:
+
+def replay_proposal(replayer, td, actions: np.ndarray, cameras, bodies, margin: int, stride: int = 1) -> Replay:
     """Restore ``replayer`` to the decision point ``td`` (its ``episode_seed`` / ``("sim", ...)``
-    keys) and execute ``actions`` ``[T, d_a]``; stops where the task ends the episode."""
+    keys) and execute the env commands ``actions`` ``[T·stride, d_a]``; stops where the task ends
+    the episode."""
     from pact_rl.envs.projection import object_boxes
 
     ts = replayer.restore(td["episode_seed"], td["sim", "state"], td["sim", "step"])
@@ -266,7 +282,7 @@ def replay_proposal(replayer, td, actions: np.ndarray, cameras, bodies, margin: 
     model, data = env.physics.model.ptr, env.physics.data.ptr
     size = env.task.image_size
     rep = Replay(now={c: ts.observation["images"][c] for c in cameras}, real={c: [] for c in cameras},
-                 boxes={c: [] for c in cameras})
+                 boxes={c: [] for c in cameras}, stride=stride)
     for a in actions:
         ts = env.step(a)
         for c in cameras:
@@ -285,13 +301,13 @@ def _chw(frames_u8: np.ndarray) -> torch.Tensor:
 
 def reached(rep: Replay, horizons) -> list[int]:
     """The horizons the replay reached (all of them unless the episode ended within the chunk)."""
-    return [h for h in horizons if h <= rep.length]
+    return [h for h in horizons if rep.index(h) < rep.length]
 
 
 def codec_reconstruction(codec, rep: Replay, cam: str, horizons, bf16: bool) -> torch.Tensor:
     """The codec's ceiling: ``decode(encode(real).mean)`` of the real frames at the reached
     horizons, float ``[len(reached), 3, S, S]`` in [0, 1] (autocast as the previews' decoding)."""
-    idx = [h - 1 for h in reached(rep, horizons)]
+    idx = [rep.index(h) for h in reached(rep, horizons)]
     if not idx:
         return torch.zeros(0, 3, rep.real[cam].shape[1], rep.real[cam].shape[2])
     real = torch.from_numpy(rep.real[cam][idx]).permute(0, 3, 1, 2).contiguous()  # uint8 [n, 3, S, S]
@@ -302,14 +318,15 @@ def codec_reconstruction(codec, rep: Replay, cam: str, horizons, bf16: bool) -> 
 def decision_metrics(forecast: torch.Tensor, rep: Replay, cam: str, recon: torch.Tensor, horizons) -> dict:
     """``{str(h): {source: {psnr, ssim, mse}, "object": {"pixels", source: {psnr, mse}} | None}}``
     for the reached horizons. ``forecast`` is float ``[T, 3, S, S]``: index ``h - 1`` predicts the
-    frame after ``h`` actions, ``rep.real[cam][h - 1]``; ``recon`` is :func:`codec_reconstruction`."""
+    frame after ``h`` policy steps, ``rep.real[cam][rep.index(h)]``; ``recon`` is
+    :func:`codec_reconstruction`."""
     from pact_rl.envs.projection import boxes_mask
 
     hs = reached(rep, horizons)
     if not hs:
         return {}
     idx = [h - 1 for h in hs]
-    real = _chw(rep.real[cam][idx])
+    real = _chw(rep.real[cam][[rep.index(h) for h in hs]])
     preds = {"forecast": forecast[idx].float().clamp(0, 1), "codec": recon,
              "persistence": _chw(rep.now[cam]).expand_as(real)}
     full = {s: frame_metrics(p, real) for s, p in preds.items()}
@@ -317,7 +334,7 @@ def decision_metrics(forecast: torch.Tensor, rep: Replay, cam: str, recon: torch
     out = {}
     for k, h in enumerate(hs):
         entry = {s: {"psnr": full[s][0][k], "ssim": full[s][1][k], "mse": full[s][2][k]} for s in preds}
-        mask = boxes_mask(rep.boxes[cam][h - 1], size)
+        mask = boxes_mask(rep.boxes[cam][rep.index(h)], size)
         entry["object"] = None
         if mask.any():
             entry["object"] = {"pixels": int(mask.sum())}
@@ -381,7 +398,8 @@ class _Run:
         self.cfg, self.policy, self.action_mode, self.cams = cfg, policy, action_mode, cams
         self.replayer, self.bodies = replayer, bodies
         self.codec = policy.module[2].codec  # the previews' decoder: the ceiling uses the same codec
-        self.planned = planned_decisions(cfg.max_steps, policy.horizon, cfg.decisions_per_episode)
+        self.stride = policy.action_stride
+        self.planned = planned_decisions(cfg.max_steps, policy.horizon * self.stride, cfg.decisions_per_episode)
         self.records, self.episodes, self.samples, self.arrays = [], [], [], []
         self.timing = {"proposal": [], "replay": [], "metrics": []}
         self.checked_frames = 0
@@ -394,7 +412,7 @@ class _Run:
     def measure(self, td, proposal, chunk: np.ndarray, ep: dict, decision: int) -> "Replay":
         cfg, cams = self.cfg, self.cams
         t0 = time.perf_counter()
-        rep = replay_proposal(self.replayer, td, chunk, cams, self.bodies, cfg.margin)
+        rep = replay_proposal(self.replayer, td, chunk, cams, self.bodies, cfg.margin, self.stride)
         t1 = time.perf_counter()
         forecast = {c: proposal["forecast", "image", c][0].float().cpu() for c in cams}
         recon = {c: codec_reconstruction(self.codec, rep, c, cfg.horizons, cfg.bf16) for c in cams}
@@ -407,15 +425,17 @@ class _Run:
         self.timing["metrics"].append(time.perf_counter() - t1)
         self.records.append(rec)
         ep["measured"] += 1
-        if rep.length >= max(cfg.horizons):
+        if rep.index(max(cfg.horizons)) < rep.length:
             idx = [h - 1 for h in cfg.horizons]
+            real_idx = [rep.index(h) for h in cfg.horizons]
             self.samples.append({"episode": ep["index"], "seed": ep["seed"], "decision": decision, "step": ep["steps"],
                                  "forecast": {c: _to_u8(forecast[c][idx]) for c in cams},
-                                 "real": {c: rep.real[c][idx] for c in cams},
+                                 "real": {c: rep.real[c][real_idx] for c in cams},
                                  "codec": {c: _to_u8(recon[c]) for c in cams},
-                                 "boxes": {c: [rep.boxes[c][k] for k in idx] for c in cams}})
+                                 "boxes": {c: [rep.boxes[c][k] for k in real_idx] for c in cams}})
         if cfg.save_arrays:
-            self.arrays.append(_array_row(td, chunk, rep, forecast, cams, ep, decision, self.policy.horizon))
+            self.arrays.append(_array_row(td, chunk, rep, forecast, cams, ep, decision,
+                                          self.policy.horizon * self.stride))
         return rep
 
     def episode(self, index: int) -> dict:
@@ -431,7 +451,9 @@ class _Run:
                 t0 = time.perf_counter()
                 proposal = self.policy(td.unsqueeze(0))
                 self.timing["proposal"].append(time.perf_counter() - t0)
-                chunk = proposal["vla_action", "chunk"][0].float().cpu().numpy()  # [T, d_a], physical units
+                # the policy's T commands as the env runs them: [T·S, d_a], physical units
+                chunk = expand_commands(proposal["vla_action", "chunk"].float().cpu(),
+                                        td[LAST_COMMAND_KEY][None].float(), self.stride)[0].numpy()
                 rep = self.measure(td, proposal, chunk, ep, decision) if decision in self.planned else None
                 if decision == self.planned[-1]:
                     break  # nothing after the last measured decision is used

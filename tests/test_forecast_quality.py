@@ -176,6 +176,23 @@ def result(fq, policy_dir, tmp_path_factory):
     return out, info
 
 
+def test_forecast_index_h_minus_1_is_the_frame_after_h_policy_steps_at_a_stride(fq):
+    """With action_stride S the replay holds one frame per env command: forecast h-1 is frame h*S-1."""
+    rng = np.random.default_rng(1)
+    S = 3
+    real = rng.integers(0, 256, (16 * S, SIZE, SIZE, 3), dtype=np.uint8)
+    now = rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    rep = fq.Replay(now={CAM: now}, real={CAM: real}, boxes={CAM: [[None]] * (16 * S)}, stride=S)
+    hs = (4, 8, 12, 16)
+    recon = torch.zeros(4, 3, SIZE, SIZE)
+    at_stride = fq.decision_metrics(fq._chw(real[S - 1::S]), rep, CAM, recon, hs)   # frames 2, 5, 8, ...
+    env_rate = fq.decision_metrics(fq._chw(real[:16]), rep, CAM, recon, hs)          # frames 0..15
+    for h in ("4", "8", "12", "16"):
+        assert at_stride[h]["forecast"]["psnr"] == fq.PSNR_CAP_DB
+        assert env_rate[h]["forecast"]["psnr"] < 20
+    assert fq.reached(fq.Replay(now={CAM: now}, real={CAM: real[:30]}, stride=S), hs) == [4, 8]
+
+
 def test_recipe_writes_the_metrics_json(result, policy_dir):
     out, info = result
     data = json.loads((out / "forecast_quality.json").read_text())
