@@ -297,7 +297,7 @@ class AbortableEnv(TransformedEnv):
 
 # ------------------------------------------------------------------------------ env builders
 def make_worker_env(task: str, *, sim_state: bool = True, history: tuple | None = None,
-                    action_stride: int = 1, **env_kwargs) -> TransformedEnv:
+                    action_stride: int | None = None, **env_kwargs) -> TransformedEnv:
     """One env for a batched-env worker: ``make_env(task, sim_state=..., **env_kwargs)`` with
     ``InitTracker``, :class:`~pact_rl.envs.commands.LastCommand` and :func:`executor_primer` for
     chunks of ``16·action_stride`` env steps (top-level, so it pickles into worker processes
@@ -305,7 +305,8 @@ def make_worker_env(task: str, *, sim_state: bool = True, history: tuple | None 
 
     ``history=(cameras, num_frames[, stride])`` adds the history buffer a world-model proposer reads
     (:func:`pact_rl.modules.actor.history_transform`; proposers that need it expose it as their
-    ``history_spec``, whose stride is their ``action_stride``)."""
+    ``history_spec``, whose stride is their ``action_stride``). ``action_stride`` defaults to the
+    history's stride (a policy's ``history_spec`` carries it), else 1."""
     from pact_rl.envs import make_env
     from pact_rl.envs.commands import LastCommand, initial_command_key
 
@@ -320,7 +321,8 @@ def make_worker_env(task: str, *, sim_state: bool = True, history: tuple | None 
             raise ValueError(f"history: expected (cameras, num_frames) or (cameras, num_frames, stride), got {history!r}")
         cameras, num_frames, stride = (*history, 1)[:3]
         transforms.append(history_transform(tuple(cameras), int(num_frames), stride=int(stride)))
-    transforms.append(executor_primer(action_dim, action_stride))
+        action_stride = int(stride) if action_stride is None else action_stride
+    transforms.append(executor_primer(action_dim, 1 if action_stride is None else action_stride))
     return TransformedEnv(env, Compose(*transforms))
 
 

@@ -71,9 +71,10 @@ class ModelConfig:
     state_eps: float = 0.01              # std floor of the state normalizer (some joints barely move)
     # env steps per policy step S: history frames and the 16 target pairs are S frames apart, so a
     # chunk spans 16*S env steps (0.32 s at S=1 and 50 Hz; 1.28 s at S=4). Saved in the policy
-    # checkpoint and read from it by everything that runs the policy. The paper's benchmarks run at
-    # 10-20 Hz with S=1 (LIBERO: 16 steps = 0.8 s); the paper preset keeps 1.
-    action_stride: int = 4
+    # checkpoint and read from it by everything that runs the policy. None: the preset's,
+    # PRESET_STRIDE (tiny 4: the 50 Hz ALOHA sim; paper 1: the paper's benchmarks run at 10-20 Hz,
+    # LIBERO's 16 steps = 0.8 s).
+    action_stride: int | None = None
     action_eps: float = 0.01             # std floor of the action normalizer (three joints have std ~1e-5)
     # extra HistoryEncoderConfig fields; 80 instruction tokens: the byte tokenizer spends one per byte
     # and the transfer_cube instructions are <= 76 bytes (the preset's 128 covers every task)
@@ -135,6 +136,17 @@ class TrainWAMConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainSection = field(default_factory=TrainSection)
     eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+PRESET_STRIDE = {"tiny": 4, "paper": 1}
+
+
+def action_stride(cfg: TrainWAMConfig) -> int:
+    """``model.action_stride``, or the preset's when it is None."""
+    from pact_rl.modules.actor import check_stride
+
+    s = cfg.model.action_stride
+    return check_stride(PRESET_STRIDE.get(cfg.model.preset, 1) if s is None else s, "model.action_stride")
 
 
 def config_from_dict(d: dict) -> TrainWAMConfig:
@@ -405,7 +417,7 @@ def save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, s
     def write(partial: Path) -> None:
         save_policy(partial / "policy", history_encoder=encoder, flow=flow, codec=codec,
                     action_normalizer=action_norm, latent_normalizers=latent_norms,
-                    action_stride=cfg.model.action_stride,
+                    action_stride=action_stride(cfg),
                     extra={"dataset": dataset_info, "step": step, "train_config": recorded_config(cfg)})
         torch.save({"step": step, "epoch": epoch, "batch_pos": batch_pos, "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "torch_rng": torch.get_rng_state(),
@@ -463,6 +475,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     out = Path(cfg.out)
     device = cfg.train.device
     cams = tuple(cfg.data.cameras)
+    stride = action_stride(cfg)  # a bad value fails here, before any cache is built
 
     # data: split, frozen caches (rank 0 builds them, the others wait and open), normalizers
     ds = open_dataset(cfg.data.root)
@@ -489,7 +502,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
         if rank != 0:
             feature_cache, latent_cache = open_caches()
     a, b, c = parse_allocation(cfg.model.allocation)
-    spec = WindowSpec(history=a + b + c, stride=cfg.model.action_stride, horizon=flow.config.horizon)
+    spec = WindowSpec(history=a + b + c, stride=stride, horizon=flow.config.horizon)
     source = LatentWindowSource(feature_cache, latent_cache, ds)
     train_sampler = WindowSampler(source, spec, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
                                   episodes=split.train, drop_last=True)

@@ -175,13 +175,18 @@ def test_evaluate_is_the_function_whatever_was_imported_first():
 
 
 def test_pr_and_abort_keys():
-    from pact_rl.collectors.execution import AbortOnFlag
-    from pact_rl.collectors.planner import CHUNK_KEYS
+    from pact_rl.collectors.execution import ACTION_KEYS, AbortOnFlag, make_executor
+    from pact_rl.collectors.planner import CHUNK_KEYS, ENV_CHUNK_KEY
+    from pact_rl.envs.commands import LAST_COMMAND_KEY
 
     params = inspect.signature(AbortOnFlag.__init__).parameters
     assert (params["abort_key"].default, params["aborted_key"].default) == ("abort", "aborted")
-    assert ("vla_action", "chunk") in CHUNK_KEYS and all(k[0] == "pr" for k in CHUNK_KEYS if isinstance(k, tuple)
-                                                        and k != ("vla_action", "chunk"))
+    # issue 18: ("vla_action", "chunk") stays the policy's 16 commands; the executors cache the
+    # env-rate commands under ("vla_action", "env_chunk") and emit them as "action"
+    assert ENV_CHUNK_KEY == ("vla_action", "env_chunk") and CHUNK_KEYS[0] == ENV_CHUNK_KEY
+    assert ACTION_KEYS[0] == "action" and LAST_COMMAND_KEY == ("observation", "last_command")
+    assert all(k[0] == "pr" for k in CHUNK_KEYS if isinstance(k, tuple) and k != ENV_CHUNK_KEY)
+    assert "action_stride" in inspect.signature(make_executor).parameters
 
 
 def test_eval_info_fields(tmp_path):
@@ -191,7 +196,7 @@ def test_eval_info_fields(tmp_path):
     info = evaluate(task="transfer_cube", protocol="pr", proposer=HoldProposer(), reviewer=TableReviewer({}, 8),
                     episodes=1, max_steps=4, image_size=16, out=str(tmp_path), progress=False)
     on_disk = json.loads((tmp_path / "eval_info.json").read_text())
-    assert set(on_disk) == {"config", "reviewer", "privileged", "seeds", "wall_s", "aggregate", "episodes"}
+    assert set(on_disk) == {"config", "reviewer", "privileged", "seeds", "action_stride", "wall_s", "aggregate", "episodes"}
     assert on_disk["privileged"] is False and on_disk["reviewer"]["class"] == "TableReviewer"
     assert set(on_disk["reviewer"]) == {"name", "class", "config", "privileged"}
     ep = on_disk["episodes"][0]
@@ -310,3 +315,23 @@ def test_issue13_and_14_names():
     assert (a["reviewer"], a["reviewer_option"]) == ("learned", [("checkpoint", "C")])
     assert _parse(["diagnose-review", "D", "--reviewer", "learned"])["reviewer"] == "learned"
     assert _parse(["demo", "--expert"])["expert"] is True
+
+
+def test_issue_18_names():
+    """The policy's time step: one config value, saved in the checkpoint, read by every runner."""
+    from pact_rl.data.windows import WindowSpec
+    from pact_rl.envs.commands import LastCommand, expand_commands  # noqa: F401
+    from pact_rl.modules.actor import PactWAMPolicy, StridedCatFrames, history_transform, save_policy  # noqa: F401
+    from pact_rl.modules.flow import FlowMatchingLoss
+    from tests.recipe_loader import load_recipe
+
+    train_wam = load_recipe("train_wam")
+    cfg = train_wam.TrainWAMConfig()
+    assert cfg.model.action_stride is None and cfg.model.action_eps == 0.01 and cfg.loss.mask_padding is False
+    assert train_wam.action_stride(cfg) == 4 and train_wam.PRESET_STRIDE == {"tiny": 4, "paper": 1}
+    assert "action_stride" in inspect.signature(save_policy).parameters
+    assert "stride" in inspect.signature(history_transform).parameters
+    assert isinstance(PactWAMPolicy.action_stride, property)
+    assert WindowSpec(stride=4).span == 64
+    assert "mask_padding" in inspect.signature(FlowMatchingLoss.__init__).parameters
+    assert FlowMatchingLoss.default_keys.pad_mask == "action_is_pad"
