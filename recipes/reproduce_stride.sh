@@ -4,6 +4,7 @@
 # 400-step budget, the curve table, Fixed-12 / Fixed-6 of the last checkpoint. About 60 min of
 # training + ~5 min per evaluation on a 2-core CPU; nothing else should run beside the training.
 #   S=4 MINUTES=60 OUT=runs/wam_s4 recipes/reproduce_stride.sh
+#   EXTRA="--set model.variant=action_only" S=4 OUT=runs/wam_s4_action_only recipes/reproduce_stride.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source .venv/bin/activate
@@ -20,7 +21,7 @@ PY
 python recipes/train_wam.py --root data/tc50 --codec runs/codec_tc50/codec --out "$OUT" --bf16 \
   --max-steps "$STEPS" --time-limit-min "$MINUTES" --set model.action_stride="$S" --set optim.lr=0.0005 \
   --set train.ckpt_every=0 --set train.ckpt_every_min=10 --set train.keep_ckpts=20 \
-  --set eval.every=0 --set eval.train_windows=64
+  --set eval.every=0 --set eval.train_windows=64 ${EXTRA:-}
 EVAL="--task transfer_cube --episodes 50 --seed 0 --max-steps 400 --workers 2 --quiet"
 for ck in "$OUT"/checkpoints/step-*; do
   name=$(basename "$ck")
