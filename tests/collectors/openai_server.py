@@ -16,7 +16,10 @@ Reusable by any test that needs a VLM reviewer endpoint::
 The script returns a :class:`Reply` (or a ``str``: the assistant content, or a ``dict``: a JSON
 answer object to serialize as the content). A reply can be delayed, be an HTTP error, reset the
 connection, hang until the client goes away (``server.disconnects`` counts the clients that
-closed a hanging request), or send an arbitrary (malformed) body. Requests to any path other than
+closed a hanging request), or send an arbitrary (malformed) body. A client that goes away before
+its request is complete (a body shorter than its ``Content-Length``: a cancellation that fell
+between the client's header and body sends) counts as a disconnect, not as a request: the script
+never sees it, as a real server never would. Requests to any path other than
 ``/v1/chat/completions``, or without the expected ``Authorization: Bearer <api_key>`` when one is
 set, get 404 / 401 without calling the script. Every request is recorded (thread-safe).
 
@@ -184,6 +187,11 @@ class OpenAIServer:
             def do_POST(self):
                 n = int(self.headers.get("Content-Length") or 0)
                 raw = self.rfile.read(n)
+                if len(raw) < n:  # the client went away mid-request (aborted between its header and
+                    with server._lock:  # body sends): no request reached the server, none is counted
+                        server._disconnects += 1
+                    self.close_connection = True
+                    return
                 try:
                     body = json.loads(raw)
                 except (json.JSONDecodeError, UnicodeDecodeError):
@@ -268,7 +276,8 @@ class OpenAIServer:
 
     @property
     def disconnects(self) -> int:
-        """Clients that closed the connection of a hanging request (``Reply(hang=True)``)."""
+        """Clients that closed the connection of a hanging request (``Reply(hang=True)``) or went
+        away before their request was complete (those are not in :attr:`count`)."""
         with self._lock:
             return self._disconnects
 

@@ -16,6 +16,7 @@ from tensordict import TensorDict
 from pact_rl.collectors.planner import ProposalReviewPlanner
 from pact_rl.collectors.review import (CancelToken, ReviewAnswer, ReviewFault, Reviewer, build_requests,
                                        review_proposal)
+from pact_rl.modules import reviewers
 from pact_rl.modules.reviewers import VLMReviewer
 from tests.collectors.exec_helpers import HoldProposer
 from tests.collectors.openai_server import OpenAIServer, Reply, answer, request_horizon
@@ -219,8 +220,6 @@ def test_vlm_timeouts_close_their_connections_and_free_their_threads():
         assert wait_until(lambda: len(review_threads()) <= before)
 
 
-@pytest.mark.xfail(strict=False, reason="known race (session 4): about 1 run in 8, one request cancelled after the "
-                   "veto keeps its connection open past 10 s (disconnects 1 of 2); see the closing note of issue 11")
 def test_vlm_requests_cancelled_after_a_veto_close_their_connections():
     with hanging_server(veto_at_4=True) as server:
         rv = VLMReviewer(server.base_url, "test-model", api_key_env=None, timeout_s=30)
@@ -233,6 +232,53 @@ def test_vlm_requests_cancelled_after_a_veto_close_their_connections():
         assert wait_until(lambda: server.disconnects >= server.count - 1, timeout_s=10.0), \
             (server.disconnects, server.count)
         assert server.count <= 4
+
+
+def one_request(h: int = 8):
+    return build_requests(instruction="x", current={"top": np.zeros((3, 8, 8), np.uint8)},
+                          previews={"top": np.zeros((16, 3, 8, 8), np.uint8)})[h]
+
+
+def test_vlm_cancel_between_header_and_body_sends_is_a_disconnect_not_a_request(monkeypatch):
+    # The race behind the test above's old 1-in-8 failure: http.client sends the headers and the
+    # body in two sends; a veto between them leaves the server a request cut short. The client did
+    # close its connection; the test server used to count the cut request and then crash on its
+    # body (None), so its disconnect was never counted.
+    token = CancelToken()
+    send = reviewers._TrackedHTTPConnection.send
+
+    def send_then_cancel(self, data):
+        send(self, data)
+        token.cancel("veto at checkpoint 4")  # after the first send (the headers)
+
+    monkeypatch.setattr(reviewers._TrackedHTTPConnection, "send", send_then_cancel)
+    with hanging_server(veto_at_4=True) as server:
+        rv = VLMReviewer(server.base_url, "test-model", api_key_env=None, timeout_s=30)
+        with pytest.raises(ReviewFault, match="aborted: veto at checkpoint 4") as e:
+            rv.review_cancellable(one_request(), token)
+        assert e.value.kind == "transport"
+        assert wait_until(lambda: server.disconnects == 1), (server.disconnects, server.count)
+        assert server.count == 0
+
+
+def test_vlm_cancel_before_the_abort_is_registered_sends_nothing(monkeypatch):
+    # cancelled after review_cancellable's own check but before it registers its abort: the
+    # registration runs the abort at once, so the connection is shut before anything is sent
+    token = CancelToken()
+    payload = VLMReviewer.payload
+
+    def payload_then_cancel(self, request):
+        out = payload(self, request)
+        token.cancel("veto at checkpoint 4")
+        return out
+
+    monkeypatch.setattr(VLMReviewer, "payload", payload_then_cancel)
+    with hanging_server() as server:
+        rv = VLMReviewer(server.base_url, "test-model", api_key_env=None, timeout_s=30)
+        with pytest.raises(ReviewFault, match="aborted: veto at checkpoint 4"):
+            rv.review_cancellable(one_request(), token)
+        time.sleep(0.2)
+        assert server.count == 0 and server.disconnects == 0
 
 
 @pytest.mark.parametrize("deadline_s", [0.2, 0.5])
