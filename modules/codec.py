@@ -43,7 +43,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import ClassVar, Sequence
 
 import torch
 import torch.nn as nn
@@ -98,6 +98,14 @@ class CodecConfig:
     local_mixing: bool = False  # the locality-initialised token-mixing shortcut (module docstring)
     local_mixing_sigma: float = 0.35  # its initial Gaussian width, in latent-grid cells
     local_mixing_jitter: float = 1.0  # spread of the per-channel centre offsets at init, in cells
+
+    # Hashed by the checkpoint fingerprint even at their defaults: the fields every checkpoint had
+    # when the fingerprint hashed the whole config (schema 1), so those fingerprints keep their
+    # value. Do not extend: a field added later is hashed only when it leaves its default
+    # (modules/checkpoint.py), so checkpoints written before it still load.
+    FINGERPRINT_BASE_FIELDS: ClassVar[frozenset[str]] = frozenset((
+        "image_size", "patch_size", "width", "depth", "heads", "decoder_width", "decoder_depth", "decoder_heads",
+        "latent_tokens", "latent_dim", "mlp_ratio", "local_mixing", "local_mixing_sigma", "local_mixing_jitter"))
 
     def __post_init__(self) -> None:
         ints = ("image_size", "patch_size", "width", "depth", "heads", "decoder_width",

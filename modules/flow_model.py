@@ -41,6 +41,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 import torch.nn as nn
@@ -97,6 +98,14 @@ class FlowConfig:
     heads: int = 4
     mlp_ratio: float = 4.0
     time_dim: int = 256
+
+    # Hashed by the checkpoint fingerprint even at their defaults: the fields every checkpoint had
+    # when the fingerprint hashed the whole config (schema 1), so those fingerprints keep their
+    # value. Do not extend: a field added later is hashed only when it leaves its default
+    # (modules/checkpoint.py), so checkpoints written before it still load.
+    FINGERPRINT_BASE_FIELDS: ClassVar[frozenset[str]] = frozenset((
+        "variant", "horizon", "num_views", "latent_tokens", "latent_dim", "latent_group", "action_dim",
+        "context_dim", "width", "depth", "heads", "mlp_ratio", "time_dim"))
 
     def __post_init__(self) -> None:
         check_variant(self.variant, "FlowConfig.variant")

@@ -241,8 +241,9 @@ def reviewer(name: str | os.PathLike, *, root: str | os.PathLike | None = None, 
 def weights_digest(module) -> str:
     """A short hex digest of every tensor of ``module.state_dict()`` (names, dtypes, shapes, bytes).
 
-    Weights only, unlike ``pact_rl.modules.checkpoint.fingerprint``: a config field added to
-    ``HistoryEncoderConfig`` later would change a config hash and refuse every shipped folder."""
+    Weights only: ``HistoryEncoderConfig`` is not hashed, so a field added to it later cannot refuse
+    a shipped folder (``pact_rl.modules.checkpoint.fingerprint`` hashes a config field added later
+    only when it leaves its default)."""
     import hashlib
 
     import torch
