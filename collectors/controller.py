@@ -18,10 +18,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["CHECKPOINTS", "STATUSES", "effective_blocked", "select_prefix"]
+from pact_rl.modules.review_contract import CHECKPOINTS, STATUSES  # the contract's constants, re-exported
 
-CHECKPOINTS: tuple[int, ...] = (4, 8, 12, 16)
-STATUSES: tuple[str, ...] = ("A", "R", "U")
+__all__ = ["CHECKPOINTS", "STATUSES", "effective_blocked", "select_prefix"]
 
 
 def _as_mapping(value, field: str, *, partial: bool = False) -> dict[int, object]:

@@ -9,10 +9,14 @@ Where things live (one file per component; ``pact_rl.modules.<file>``):
   (``history_qwen``);
 * ``flow``     — the joint flow transformer (``position_layout``, ``attention_mask``,
   ``FlowTransformer``), its CFM loss (``FlowMatchingLoss``) and Euler sampler (``JointFlowSampler``);
+* ``review_contract`` — what a Proposal Review reviewer implements (``Reviewer``, ``ReviewRequest``,
+  ``ReviewAnswer``, ``CancelToken``, ``CHECKPOINTS``); ``pact_rl.collectors`` re-exports it;
 * ``reviewers`` — Proposal Review reviewers (``VLMReviewer``, ``ReplayReviewer``);
 * ``learned_reviewer`` — the image-only learned reviewer (``ReviewerNet``, ``LearnedReviewer``) and
   its checkpoints;
 * ``actor``    — the composed TorchRL actor (``PactWAMPolicy``) and its history-buffer transform.
+
+Imports run one way: ``pact_rl.collectors`` imports these modules, never the reverse.
 
 Names are imported lazily (``pact_rl.modules.history_tokens`` loads ``history`` on first use), so
 importing the package does not pull in HF transformers.
@@ -30,6 +34,7 @@ _EXPORTS = {
                 "save_history_encoder", "load_history_encoder"),
     "flow": ("FlowConfig", "FlowTransformer", "PositionLayout", "position_layout", "attention_mask",
              "FlowMatchingLoss", "JointFlowSampler", "euler_integrate", "save_flow", "load_flow"),
+    "review_contract": ("Reviewer", "ReviewRequest", "ReviewAnswer", "ReviewFault", "CancelToken"),
     "reviewers": ("VLMReviewer", "ReplayReviewer"),
     "learned_reviewer": ("ReviewerNet", "ReviewerNetConfig", "LearnedReviewer", "save_reviewer", "load_reviewer"),
     "actor": ("PactWAMPolicy", "history_transform", "save_policy", "load_policy"),

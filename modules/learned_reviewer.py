@@ -1,8 +1,8 @@
 """A learned Proposal Review reviewer: sees only images, runs locally, no API and no simulator.
 
-It answers the same request the VLM gets (:class:`pact_rl.collectors.review.ReviewRequest`: the
+It answers the same request the VLM gets (:class:`pact_rl.modules.review_contract.ReviewRequest`: the
 instruction, the current frame of every camera, the previews at checkpoints 4..h of every camera and
-h) through the :class:`~pact_rl.collectors.review.Reviewer` interface, so Proposal Review, the
+h) through the :class:`~pact_rl.modules.review_contract.Reviewer` interface, so Proposal Review, the
 planners, the fault accounting, ``evaluate`` and ``diagnose-review`` use it unchanged.
 
 Two pieces:
@@ -54,7 +54,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from pact_rl.collectors.review import CHECKPOINTS, CancelToken, ReviewAnswer, Reviewer, ReviewRequest
+from pact_rl.modules.review_contract import CHECKPOINTS, CancelToken, ReviewAnswer, Reviewer, ReviewRequest
 
 __all__ = ["REVIEWER_FORMAT", "ReviewerNetConfig", "ReviewerNet", "LearnedReviewer", "Calibration",
            "save_reviewer", "load_reviewer", "hash_instruction", "request_tensordict", "OK_CLASS"]

@@ -1,4 +1,4 @@
-"""Proposal Review reviewers behind one interface (:class:`pact_rl.collectors.review.Reviewer`).
+"""Proposal Review reviewers behind one interface (:class:`pact_rl.modules.review_contract.Reviewer`).
 
 * :class:`VLMReviewer` — a vision–language model behind any OpenAI-compatible chat-completions
   server (a hosted API, vLLM, SGLang), reasoning models included. Images go as base64 data URLs;
@@ -32,8 +32,8 @@ from collections import OrderedDict
 import mujoco
 import numpy as np
 
-from pact_rl.collectors.review import (CHECKPOINTS, CancelToken, ReviewAnswer, ReviewFault, Reviewer,
-                                       ReviewRequest)
+from pact_rl.modules.review_contract import (CHECKPOINTS, CancelToken, ReviewAnswer, ReviewFault, Reviewer,
+                                             ReviewRequest)
 
 __all__ = ["ANSWER_SCHEMA", "ReplayReviewer", "SYSTEM_PROMPT", "VLMReviewer", "parse_answer"]
 
