@@ -15,6 +15,10 @@ Subcommands:
   seeds; writes ``eval_info.json`` (``pact_rl.collectors.evaluate``);
 * ``harvest-proposals`` — w/o-PR episodes of a policy; saves random decisions with their decoded
   previews and replay labels (``pact_rl.collectors.harvest``);
+* ``diagnose-policy`` — why a trained policy fails: its chunks along the scripted expert's path
+  (teacher-forced) per stage, phase and joint group beside the copy-the-state baseline, and its
+  closed-loop trace beside the expert's on the same seed (waypoints, stalls, stage drops); JSON +
+  PNGs (``recipes/diagnose_policy.py``, every argument passed on);
 * ``diagnose-review PROPOSALS_DIR`` — FA/FR of a reviewer on saved, replay-labelled proposals per
   reviewer-input condition (``pact_rl.collectors.diagnostics``);
 * ``pretrained list`` / ``pretrained info NAME`` — the shipped policy checkpoints, each with its size,
@@ -518,6 +522,12 @@ def cmd_recipe(args) -> int:
     return run_recipe(args.command, args.recipe_argv)
 
 
+def cmd_diagnose_policy(args) -> int:
+    """``pact-rl diagnose-policy``: ``recipes/diagnose_policy.py``'s ``main`` on the arguments as given."""
+    load_recipe("diagnose_policy").main(args.recipe_argv, prog="pact-rl diagnose-policy")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pact-rl", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -627,6 +637,11 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(command, add_help=False, help=f"{what[command]}: recipes/{name}.py, same flags and "
                                                          f"--set KEY=VALUE overrides (--help: config defaults)")
         p.set_defaults(func=cmd_recipe, recipe_argv=[], forward_argv=True)
+
+    p = sub.add_parser("diagnose-policy", add_help=False,
+                       help="why a trained policy fails: teacher-forced along the expert vs closed loop beside it "
+                            "(recipes/diagnose_policy.py, same flags; --help lists them)")
+    p.set_defaults(func=cmd_diagnose_policy, recipe_argv=[], forward_argv=True)
 
     from pact_rl.collectors.diagnostics import add_diagnose_review_parser
 
