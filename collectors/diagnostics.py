@@ -33,12 +33,15 @@ from pact_rl.collectors.review import INPUT_CONDITIONS, ReviewAnswer, Reviewer, 
 
 __all__ = [
     "FORMAT_VERSION",
+    "ProposalFiles",
     "SavedProposal",
     "add_diagnose_review_parser",
     "cmd_diagnose_review",
     "diagnose_review",
     "load_proposals",
     "make_expert_proposals",
+    "proposal_paths",
+    "read_proposal",
     "save_proposal",
 ]
 
@@ -122,29 +125,54 @@ def save_proposal(directory, *, instruction: str, current: dict[str, np.ndarray]
     return path
 
 
-def load_proposals(directory) -> list[SavedProposal]:
-    """All ``proposal_*.npz`` of ``directory`` in name order."""
+def proposal_paths(directory) -> list[Path]:
+    """The ``proposal_*.npz`` files of ``directory`` in name order (at least one)."""
     directory = Path(directory)
     if not directory.is_dir():
         raise FileNotFoundError(f"proposals directory: {directory} does not exist or is not a directory")
     paths = sorted(directory.glob("proposal_*.npz"))
     if not paths:
         raise FileNotFoundError(f"proposals directory: no proposal_*.npz files in {directory}")
-    out = []
-    for path in paths:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-            if meta.get("format") != FORMAT_VERSION:
-                raise ValueError(f"{path}: format {meta.get('format')!r}, expected {FORMAT_VERSION}")
-            cams = meta["cameras"]
-            privileged = {k: meta[k] for k in _SCALARS}
-            privileged["sim_state"] = z["sim_state"]
-            privileged["actions"] = z["actions"]
-            labels = {int(h): ReviewAnswer(a["status"], a["blocked"], a["reason"]) for h, a in meta["labels"].items()}
-            out.append(SavedProposal(meta["instruction"], {c: z[f"current__{c}"] for c in cams},
-                                     {c: z[f"previews__{c}"] for c in cams}, privileged,
-                                     _check_labels(labels), path, meta.get("source", {})))
-    return out
+    return paths
+
+
+def read_proposal(path) -> SavedProposal:
+    """One file written by :func:`save_proposal`."""
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        if meta.get("format") != FORMAT_VERSION:
+            raise ValueError(f"{path}: format {meta.get('format')!r}, expected {FORMAT_VERSION}")
+        cams = meta["cameras"]
+        privileged = {k: meta[k] for k in _SCALARS}
+        privileged["sim_state"] = z["sim_state"]
+        privileged["actions"] = z["actions"]
+        labels = {int(h): ReviewAnswer(a["status"], a["blocked"], a["reason"]) for h, a in meta["labels"].items()}
+        return SavedProposal(meta["instruction"], {c: z[f"current__{c}"] for c in cams},
+                             {c: z[f"previews__{c}"] for c in cams}, privileged,
+                             _check_labels(labels), path, meta.get("source", {}))
+
+
+class ProposalFiles:
+    """The proposals of a directory, read one at a time as they are iterated (none held).
+
+    ``len()`` is the number of files; each iteration reads them again in name order. What
+    :func:`diagnose_review` streams: 1,804 proposals at 224 px are ~900 MB in memory at once."""
+
+    def __init__(self, directory):
+        self.paths = proposal_paths(directory)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __iter__(self):
+        return (read_proposal(p) for p in self.paths)
+
+
+def load_proposals(directory) -> list[SavedProposal]:
+    """All ``proposal_*.npz`` of ``directory`` in name order, in memory (see :class:`ProposalFiles`
+    to read them one at a time)."""
+    return list(ProposalFiles(directory))
 
 
 def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, *, deadline_s: float = 30.0,
@@ -165,13 +193,16 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
     no technical exception under any condition (all conditions share actions, states and labels).
 
     Args:
-        proposals: a sequence of :class:`SavedProposal` (e.g. :func:`load_proposals`).
+        proposals: an iterable of :class:`SavedProposal`, read once in order: a
+            :class:`ProposalFiles` (one file in memory at a time), a generator, or a list
+            (:func:`load_proposals`).
         reviewer: any :class:`Reviewer`, or a mapping ``{condition: Reviewer}`` (one reviewer per
             input condition, e.g. learned reviewers each trained on its input); privileged facts
             are passed along (the replay reviewer needs them, others ignore them).
         conditions: a subset of ``("previews", "current_only", "copied_current")``.
         deadline_s: the deadline of each request, as :func:`review_proposal`.
-        progress: optional callable ``(done, total)``.
+        progress: optional callable ``(done, total)`` (``total`` is ``None`` when ``proposals`` has
+            no length).
 
     Returns:
         ``{"conditions": {cond: {"FA", "FR" (fractions in [0, 1], None when the denominator is 0),
@@ -186,9 +217,6 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
     for c in conditions:
         if c not in INPUT_CONDITIONS:
             raise ValueError(f"conditions: expected entries of {list(INPUT_CONDITIONS)}, got {c!r}")
-    proposals = list(proposals)
-    if not proposals:
-        raise ValueError("proposals: expected at least one saved proposal, got none")
     if isinstance(reviewer, dict):
         missing = [c for c in conditions if c not in reviewer]
         if missing:
@@ -196,8 +224,12 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
         per_condition = {c: reviewer[c] for c in conditions}
     else:
         per_condition = {c: reviewer for c in conditions}
+    # Streamed: each proposal is reviewed under every condition, then only its labels, path and
+    # reviews are kept (not its frames), so a ProposalFiles or a generator is read one at a time.
+    total = len(proposals) * len(conditions) if hasattr(proposals, "__len__") else None
     reviews: dict[str, list] = {c: [] for c in conditions}
-    total = len(proposals) * len(conditions)
+    qualified_at: list[dict[int, bool]] = []  # per proposal: h -> label is A
+    paths: list = []
     for i, p in enumerate(proposals):
         for j, c in enumerate(conditions):
             reviews[c].append(review_proposal(per_condition[c], instruction=p.instruction, current=p.current,
@@ -205,14 +237,19 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
                                               deadline_s=deadline_s))
             if progress is not None:
                 progress(i * len(conditions) + j + 1, total)
-    valid = [i for i in range(len(proposals)) if all(reviews[c][i].exception is None for c in conditions)]
-    failed = sum(not proposals[i].qualified(h) for i in valid for h in CHECKPOINTS)
+        qualified_at.append({h: p.qualified(h) for h in CHECKPOINTS})
+        paths.append(p.path)
+    n = len(qualified_at)
+    if not n:
+        raise ValueError("proposals: expected at least one saved proposal, got none")
+    valid = [i for i in range(n) if all(reviews[c][i].exception is None for c in conditions)]
+    failed = sum(not qualified_at[i][h] for i in valid for h in CHECKPOINTS)
     qualified = len(valid) * len(CHECKPOINTS) - failed
-    out: dict = {"proposals": len(proposals), "common_valid": len(valid), "failed_prefixes": failed,
+    out: dict = {"proposals": n, "common_valid": len(valid), "failed_prefixes": failed,
                  "qualified_prefixes": qualified, "conditions": {}}
     for c in conditions:
-        fa = sum(1 for i in valid for h in CHECKPOINTS if not proposals[i].qualified(h) and reviews[c][i].k >= h)
-        fr = sum(1 for i in valid for h in CHECKPOINTS if proposals[i].qualified(h) and reviews[c][i].k < h)
+        fa = sum(1 for i in valid for h in CHECKPOINTS if not qualified_at[i][h] and reviews[c][i].k >= h)
+        fr = sum(1 for i in valid for h in CHECKPOINTS if qualified_at[i][h] and reviews[c][i].k < h)
         kinds: dict[str, int] = {}
         for r in reviews[c]:
             for kind in r.faults.values():
@@ -223,10 +260,10 @@ def diagnose_review(proposals, reviewer: Reviewer, conditions=INPUT_CONDITIONS, 
             "qualified_prefixes": qualified,
             "mean_k": float(np.mean([reviews[c][i].k for i in valid])) if valid else None,
             "exceptions": sum(r.exception is not None for r in reviews[c]), "fault_kinds": kinds,
-            "proposals": len(proposals)}
-    out["records"] = [{"path": None if p.path is None else str(p.path),
+            "proposals": n}
+    out["records"] = [{"path": None if path is None else str(path),
                        **{c: {"k": reviews[c][i].k, "exception": reviews[c][i].exception} for c in conditions}}
-                      for i, p in enumerate(proposals)]
+                      for i, path in enumerate(paths)]
     return out
 
 
@@ -372,8 +409,8 @@ def cmd_diagnose_review(args) -> int:
     reviewer = _make_reviewer(args)
     reviewers = reviewer if isinstance(reviewer, dict) else {c: reviewer for c in args.conditions}
     try:
-        proposals = load_proposals(args.proposals_dir)
-        first = proposals[0]
+        proposals = ProposalFiles(args.proposals_dir)  # streamed: one proposal in memory at a time
+        first = read_proposal(proposals.paths[0])
         for r in reviewers.values():  # a reviewer that knows what it can read refuses before any review
             check = getattr(r, "check_inputs", None)
             if callable(check):
