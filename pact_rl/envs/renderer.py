@@ -5,12 +5,31 @@ All requested cameras are drawn side by side into one offscreen buffer and read 
 (0, 1, 2) are drawn, so the collision meshes of the arms (group 3) never reach the rasterizer.
 The GL context is created lazily on first use, so an env can be built in one process and stepped
 in another (``ParallelEnv`` workers).
+
+Several renderers in one process (two envs, an env and a ``SimReplayer``) each own a GL context
+and an ``MjrContext``. ``mjr_freeContext`` deletes its GL objects (offscreen framebuffer,
+renderbuffers, textures) by name in whatever GL context is *current*, and every context numbers
+its objects alike (offscreen framebuffer 1, ...). So an ``MjrContext`` must only ever be freed
+with its own GL context current: freed under another renderer's context, it deletes that
+renderer's framebuffer, whose ``mjr_readPixels`` then fails silently and hands back the last
+frame drawn, forever (issue 19 §1). :meth:`MultiCameraRenderer.close` and the garbage collector
+(a ``weakref.finalize``) both free through :func:`_free_gl`, which does it in the right context
+and restores the caller's binding.
 """
 
 from __future__ import annotations
 
+import weakref
+
 import mujoco
 import numpy as np
+
+
+def _free_gl(ctx, con) -> None:
+    """Free ``con`` with its own GL context ``ctx`` current, then ``ctx`` (prior binding kept)."""
+    with ctx.as_current():
+        con.free()
+    ctx.free()
 
 
 class MultiCameraRenderer:
@@ -32,6 +51,7 @@ class MultiCameraRenderer:
         if model.vis.global_.offheight < self.size:
             model.vis.global_.offheight = self.size
         self._ctx = None
+        self._finalizer = None
         self._buffer = np.empty((self.size, width, 3), dtype=np.uint8)
 
     def _init_gl(self) -> None:
@@ -40,6 +60,10 @@ class MultiCameraRenderer:
         self._ctx = mujoco.GLContext(width, self.size)
         self._ctx.make_current()
         self._con = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+        # dropped without close(): free in the right context. At interpreter exit the EGL display
+        # may already be terminated, so leave teardown to the process's end there.
+        self._finalizer = weakref.finalize(self, _free_gl, self._ctx, self._con)
+        self._finalizer.atexit = False
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._scene = mujoco.MjvScene(m, maxgeom=1000)
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
@@ -64,7 +88,7 @@ class MultiCameraRenderer:
         if self._ctx is None:
             self._init_gl()
         else:
-            self._ctx.make_current()
+            self._ctx.make_current()  # another renderer may have been current since
         s = self.size
         for i, cam in enumerate(self._cams):
             mujoco.mjv_updateScene(self._model, data, self._opt, self._pert, cam,
@@ -77,9 +101,9 @@ class MultiCameraRenderer:
 
     def close(self) -> None:
         if self._ctx is not None:
-            self._con.free()
-            self._ctx.free()
-            self._ctx = None
+            self._finalizer()  # _free_gl(ctx, con), once
+            self._finalizer = None
+            self._ctx = self._con = None
 
     def __getstate__(self):
         raise TypeError("MultiCameraRenderer holds a GL context and cannot be pickled")
