@@ -19,7 +19,7 @@ import torch
 
 __all__ = ["config_from_dict", "apply_override", "warmup_cosine", "autocast", "checkpoint_dir",
            "latest_checkpoint", "commit_checkpoint", "RECORD_BASE", "portable_path", "recorded_path",
-           "portable_command", "machine_record"]
+           "portable_command", "portable_record", "machine_record"]
 
 
 # ----------------------------------------------------------------------------------------- records
@@ -58,6 +58,18 @@ def portable_command(argv: list[str]) -> list[str]:
         else:
             out.append(a)
     return out
+
+
+def portable_record(value):
+    """A JSON value with every string that is an absolute path made :func:`portable_path` (records
+    written before records were portable, e.g. an older run.json, pass through this on export)."""
+    if isinstance(value, dict):
+        return {k: portable_record(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [portable_record(v) for v in value]
+    if isinstance(value, str) and os.path.isabs(value):
+        return "python" if Path(value).name.startswith("python") else portable_path(value)
+    return value
 
 
 def machine_record() -> dict:

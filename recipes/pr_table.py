@@ -29,7 +29,7 @@ from pact_rl import training
 
 DEFAULT = {
     "out": "runs/pr/table",
-    "eval": {"task": "transfer_cube", "episodes": 100, "seed": 0, "workers": 4, "max_steps": 300,
+    "eval": {"task": "transfer_cube", "episodes": 100, "seed": 0, "workers": 4, "max_steps": 400,
              "variant": "clean", "cameras": ["top"], "image_size": 96, "action_mode": "joint",
              "instructions": "train", "progress": True},
     "proposer": {"name": "policy", "options": {"checkpoint": "tiny-transfer-cube", "bf16": True}},

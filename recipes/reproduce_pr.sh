@@ -7,9 +7,9 @@ source .venv/bin/activate
 export MUJOCO_GL=egl
 OUT=${OUT:-runs/pr}
 POLICY="--proposer-option checkpoint=tiny-transfer-cube --proposer-option bf16=true"
-pact-rl harvest-proposals $POLICY --episodes 100 --seed 1000 --per-episode 0 --workers 4 --max-steps 300 \
+pact-rl harvest-proposals $POLICY --episodes 100 --seed 1000 --per-episode 0 --workers 4 --max-steps 400 \
   --out $OUT/harvest_train --quiet
-pact-rl harvest-proposals $POLICY --episodes 100 --seed 0 --per-episode 0 --workers 4 --max-steps 300 \
+pact-rl harvest-proposals $POLICY --episodes 100 --seed 0 --per-episode 0 --workers 4 --max-steps 400 \
   --out $OUT/harvest_heldout --quiet
 for c in previews current_only copied_current; do
   pact-rl train-reviewer --proposals $OUT/harvest_train --out $OUT/reviewer_$c --inputs $c --epochs 20 --time-limit-min 8

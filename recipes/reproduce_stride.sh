@@ -25,12 +25,12 @@ python recipes/train_wam.py --root data/tc50 --codec runs/codec_tc50/codec --out
 EVAL="--task transfer_cube --episodes 50 --seed 0 --max-steps 400 --workers 2 --quiet"
 for ck in "$OUT"/checkpoints/step-*; do
   name=$(basename "$ck")
-  [ -f "$OUT/eval/$name/eval_info.json" ] || pact-rl evaluate $EVAL --protocol full \
+  [ -f "$OUT/eval/$name/eval_info.json" ] || pact-rl evaluate $EVAL --protocol full --proposer policy \
     --proposer-option checkpoint="$ck/policy" --proposer-option bf16=true --out "$OUT/eval/$name"
 done
 last=$(ls -d "$OUT"/checkpoints/step-* | tail -1)
 for p in fixed12 fixed6; do
-  [ -f "$OUT/eval_$p/eval_info.json" ] || pact-rl evaluate $EVAL --protocol $p \
+  [ -f "$OUT/eval_$p/eval_info.json" ] || pact-rl evaluate $EVAL --protocol $p --proposer policy \
     --proposer-option checkpoint="$last/policy" --proposer-option bf16=true --out "$OUT/eval_$p"
 done
 python recipes/report_wam.py "$OUT"/eval/step-* --out "$OUT/report"

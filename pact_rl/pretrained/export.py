@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from pact_rl.pretrained import MAX_BYTES, NAME_PATTERN, PRETRAINED_FORMAT, check_files, load, weights_digest
-from pact_rl.training import portable_path
+from pact_rl.training import portable_path, portable_record
 
 __all__ = ["export_pretrained", "action_difference", "check_bf16", "example_inputs", "round_bf16_", "policy_dir"]
 
@@ -160,7 +160,7 @@ def export_pretrained(checkpoint_dir: str | os.PathLike, name: str, out_root: st
                          "codec_stored_in": "history/model.safetensors" if shared else "codec.safetensors",
                          "weights_bytes": size, **fingerprints,
                          "exported": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        (partial / "record.json").write_text(json.dumps(rec, indent=2) + "\n")
+        (partial / "record.json").write_text(json.dumps(portable_record(rec), indent=2) + "\n")
         size = check_files(partial)
         if size > max_bytes:
             biggest = sorted(((f.stat().st_size, str(f.relative_to(partial))) for f in partial.rglob("*")
