@@ -143,7 +143,7 @@ def _select(staged: list[Path], per_episode: int, rng: np.random.Generator) -> l
 
 def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", proposer_options: dict | None = None,
                       episodes: int = 10, seed: int = 0, per_episode: int = 1, workers: int = 1,
-                      max_steps: int = 300, variant: str = "clean", cameras=("top",), image_size: int = 96,
+                      max_steps: int = 400, variant: str = "clean", cameras=("top",), image_size: int = 96,
                       action_mode: str = "joint", instructions: str = "train", labeller=None,
                       progress: bool = True, command: list[str] | None = None) -> dict:
     """Run ``episodes`` w/o-PR episodes (env seeds ``seed .. seed + episodes - 1``) and keep
@@ -296,7 +296,7 @@ def add_harvest_parser(sub):
     p.add_argument("--proposer-option", type=_option, action="append", metavar="KEY=VALUE",
                    help="proposer factory argument (JSON value), repeatable; policy: checkpoint=PATH or a "
                         "shipped name, bf16=true")
-    run_args(p, max_steps=300)
+    run_args(p, max_steps=400)
     p.add_argument("--per-episode", type=int, default=1,
                    help="random decisions kept per episode (the paper: 1); 0 keeps every decision")
     p.add_argument("--out", required=True, help="output folder (proposal_*.npz, harvest.json, full/)")

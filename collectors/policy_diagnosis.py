@@ -115,12 +115,15 @@ def detect_stalls(commands, states, stages, expert_states, expert_stages, eps: f
             "expert_moving_by_stage": {str(k): v for k, v in moving.items()}}
 
 
-def stage_drops(stages) -> tuple[list[dict], int | None]:
+def stage_drops(stages, persist: int = 10) -> tuple[list[dict], int | None]:
     """Every step where the stage decreases (``{"step", "from", "to"}``; ``step`` indexes
-    ``stages``), and the first step where it falls from >= 2 below 2 (None if never)."""
+    ``stages``), and the first step where it falls from >= 2 below 2 and stays below 2 for
+    ``persist`` steps (or to the end of the trace): the cube slipped, not a one-step contact
+    flicker of the stage signal (None if never)."""
     s = [int(x) for x in stages]
     drops = [{"step": t, "from": s[t - 1], "to": s[t]} for t in range(1, len(s)) if s[t] < s[t - 1]]
-    lost = next((d["step"] for d in drops if d["from"] >= 2 > d["to"]), None)
+    lost = next((d["step"] for d in drops if d["from"] >= 2 > d["to"]
+                 and all(x < 2 for x in s[d["step"]:d["step"] + persist])), None)
     return drops, lost
 
 

@@ -76,7 +76,7 @@ def cmd_demo(args) -> int:
     flags default to ``None`` in the parser, so a flag of the other mode is an error, not ignored."""
     expert_flags = {"variant": "clean", "action_mode": "joint", "cameras": None, "image_size": 96}
     model_flags = {"episodes": 2, "protocols": ["pr", "full"], "checkpoint": "tiny-transfer-cube",
-                   "reviewer_checkpoint": None, "workers": None, "max_steps": 300}
+                   "reviewer_checkpoint": None, "workers": None, "max_steps": 400}
     own, other = (expert_flags, model_flags) if args.expert else (model_flags, expert_flags)
     given = [k for k in other if getattr(args, k) is not None]
     if given:
@@ -552,7 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--reviewer-checkpoint", default=None,
                    help="learned reviewer folder or shipped policy name (default: the one shipped with --checkpoint)")
     g.add_argument("--workers", type=int, default=None, help="env workers (default min(episodes, 2))")
-    g.add_argument("--max-steps", type=int, default=None, help="episode step limit (default 300)")
+    g.add_argument("--max-steps", type=int, default=None, help="episode step limit (default 400)")
     g.add_argument("--quiet", action="store_true", help="no progress bars")
     g = p.add_argument_group("the scripted-expert demo (--expert)")
     g.add_argument("--variant", default=None, choices=VARIANTS, help="default clean")

@@ -342,7 +342,7 @@ def default_reviewer(checkpoint: str) -> str:
 
 def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
              protocols=DEFAULT_PROTOCOLS, checkpoint: str = DEFAULT_POLICY, reviewer_checkpoint: str | None = None,
-             workers: int | None = None, max_steps: int = 300, out: str | Path = "runs/demo",
+             workers: int | None = None, max_steps: int = 400, out: str | Path = "runs/demo",
              cameras=("top",), image_size: int = 96, progress: bool = True, echo=print) -> dict:
     """Run the demo (module docstring); returns ``{"infos": {protocol: eval_info}, "sheet",
     "plot", "wall_s"}``. ``checkpoint``: a shipped policy name or a checkpoint folder (bf16

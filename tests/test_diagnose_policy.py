@@ -176,6 +176,9 @@ def test_stage_drop_step_on_a_known_trace(pd):
                      {"step": 11, "from": 2, "to": 0}]
     assert lost == 11  # 2 -> 0: the cube slipped; 1 -> 0 (a touch lost) and 3 -> 2 keep it lifted
     assert pd.stage_drops([0, 1, 0, 1, 2, 3, 4]) == ([{"step": 2, "from": 1, "to": 0}], None)
+    # a one-step flicker of the stage signal (2 -> 0 -> 2) is not a lost lift; a lasting drop is
+    flicker = [2] * 5 + [0] + [2] * 5 + [0] * 12
+    assert pd.stage_drops(flicker)[1] == 11 and len(pd.stage_drops(flicker)[0]) == 2
 
 
 def test_target_indices_and_phases(pd):

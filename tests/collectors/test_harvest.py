@@ -273,7 +273,7 @@ def test_harvesting_proposer_stages_valid_proposals_only(tmp_path):
     assert sorted(p.name for p in (tmp_path / "st").iterdir()) == ["5_00000.npz", "7_00032.npz"]
     with np.load(tmp_path / "st" / "7_00032.npz") as z:
         meta = json.loads(str(z["meta"]))
-        assert meta == {"instruction": "do it", "episode_seed": 7, "step": 32, "cameras": ["top"]}
+        assert meta == {"instruction": "do it", "episode_seed": 7, "step": 32, "cameras": ["top"], "action_stride": 1}
         np.testing.assert_array_equal(z["current__top"], td["observation", "image", "top"][2].numpy())
         prev = out[forecast_key("top")][2]
         np.testing.assert_array_equal(z["previews__top"], (prev.clamp(0, 1) * 255).round().to(torch.uint8).numpy())
