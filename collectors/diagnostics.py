@@ -98,8 +98,12 @@ def save_proposal(directory, *, instruction: str, current: dict[str, np.ndarray]
     if missing:
         raise ValueError(f"privileged: missing keys {missing}")
     actions = np.asarray(privileged["actions"], dtype=np.float64)
-    if actions.ndim != 2 or actions.shape[0] != CHECKPOINTS[-1]:
-        raise ValueError(f"privileged['actions']: expected [16, d_a], got shape {list(actions.shape)}")
+    stride = privileged.get("action_stride", 1)
+    if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise ValueError(f"privileged['action_stride']: expected an int >= 1, got {stride!r}")
+    if actions.ndim != 2 or actions.shape[0] != CHECKPOINTS[-1] * stride:
+        raise ValueError(f"privileged['actions']: expected the env-rate commands [16 * action_stride = "
+                         f"{CHECKPOINTS[-1] * stride}, d_a], got shape {list(actions.shape)}")
     if not isinstance(name, str) or not name or "/" in name:
         raise ValueError(f"name: expected a non-empty file-name stem, got {name!r}")
     meta = dict(format=FORMAT_VERSION, instruction=instruction, cameras=list(current),
@@ -112,6 +116,7 @@ def save_proposal(directory, *, instruction: str, current: dict[str, np.ndarray]
     for k in _SCALARS:
         v = privileged.get(k, "train" if k == "instructions" else None)
         meta[k] = int(np.asarray(v).reshape(())) if k in ("episode_seed", "step") else str(v)
+    meta["action_stride"] = int(stride)
     arrays = {"meta": np.array(json.dumps(meta)),
               "sim_state": np.asarray(privileged["sim_state"], dtype=np.float64).reshape(-1),
               "actions": actions}
@@ -145,6 +150,7 @@ def read_proposal(path) -> SavedProposal:
             raise ValueError(f"{path}: format {meta.get('format')!r}, expected {FORMAT_VERSION}")
         cams = meta["cameras"]
         privileged = {k: meta[k] for k in _SCALARS}
+        privileged["action_stride"] = int(meta.get("action_stride", 1))  # files before it: env rate
         privileged["sim_state"] = z["sim_state"]
         privileged["actions"] = z["actions"]
         labels = {int(h): ReviewAnswer(a["status"], a["blocked"], a["reason"]) for h, a in meta["labels"].items()}

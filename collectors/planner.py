@@ -203,8 +203,12 @@ def _instructions(td: TensorDictBase) -> list[str]:
 def proposer_stride(proposer, action_stride: int | None = None) -> int:
     """The env steps per policy step a planner executes ``proposer``'s chunks at: ``action_stride``
     when given (it must agree with the proposer's own), else the proposer's ``action_stride``
-    (read from its checkpoint), else 1."""
+    (read from its checkpoint) or the stride of its ``history_spec`` (a wrapper that passes its
+    policy's history on), else 1."""
     own = getattr(proposer, "action_stride", None)
+    spec = getattr(proposer, "history_spec", None)
+    if own is None and isinstance(spec, tuple) and len(spec) == 3:
+        own = spec[2]
     stride = own if action_stride is None else action_stride
     stride = 1 if stride is None else stride
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:

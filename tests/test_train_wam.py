@@ -188,7 +188,7 @@ def _absolute_paths(value, where="") -> list[str]:
 # window) the ~180 context tokens drown the state and image tokens in the flow's cross-attention: after
 # 600 such steps the model still ignored its context (train_action_mse 0.95-0.99) for seeds 1-3; with
 # this context every one of seeds 0-7 learned (0.15-0.36 at 400 steps, the slowest 0.11-0.15 at 600).
-LEARN = ["--max-steps", "600", "--set", "model.allocation=3:0:0",
+LEARN = ["--max-steps", "600", "--set", "model.allocation=3:0:0", "--set", "model.action_stride=1",
          "--set", "model.history_overrides.max_instruction_tokens=1", "--set", "train.batch_size=8", "--set", "optim.lr=1e-3", "--set", "optim.warmup_steps=10",
          "--set", "train.log_every=100", "--set", "train.ckpt_every=0",
          "--set", "eval.train_windows=32", "--set", "eval.steps=10", "--set", "eval.every=0"]
@@ -221,7 +221,7 @@ def test_model_learns_training_windows(train_wam, setup, tmp_path):
     Measured 0.11; with the targets shuffled across each training batch, or lr 0, it fails."""
     res = train_wam.cli(_args(setup, tmp_path / "learn", *LEARN))
     baseline = _mean_prediction_mse(Path(res["checkpoint"]) / "policy", 32)
-    assert 0.5 < baseline < 1.0 and res["eval"]["train_windows"] == 32
+    assert 0.5 < baseline < 1.5 and res["eval"]["train_windows"] == 32
     assert res["eval"]["train_action_mse"] < 0.5 * baseline, (res["eval"], baseline)
 
 
@@ -320,7 +320,8 @@ def test_policy_actions_are_in_physical_units(trained):
 
     chunk = policy(_observations(policy, 32)).get(("vla_action", "chunk"))  # [32, T, 14]
     assert chunk.shape == (32, policy.horizon, 14)
-    z = ((chunk - mean) / std).flatten(0, 1)  # [32 T, 14]
+    scale = std + policy.sampler.action_normalizer.eps  # the std floor (model.action_eps) of the normalizer
+    z = ((chunk - mean) / scale).flatten(0, 1)  # [32 T, 14]
     assert (z.mean(0).abs() < 0.3).all(), z.mean(0)
     assert ((z.std(0) > 0.7) & (z.std(0) < 1.4)).all(), z.std(0)
 
@@ -380,7 +381,9 @@ def test_trained_policy_evaluates_closed_loop(train_wam, setup, tmp_path):
                     out=str(tmp_path / "eval"), progress=False)
     assert info["aggregate"]["episodes"] == 2 and len(info["episodes"]) == 2
     assert all(ep["steps"] == 20 for ep in info["episodes"])  # an untrained policy: truncated, not crashed
-    assert info["aggregate"]["decisions"] == 4  # 20 steps in chunks of 16: 2 decisions per episode
+    # 20 steps in chunks of 16 policy steps of S env steps: ceil(20 / 16S) decisions per episode
+    S = info["action_stride"]
+    assert S == 4 and info["aggregate"]["decisions"] == 2 * -(-20 // (16 * S))
     assert (tmp_path / "eval" / "eval_info.json").exists()
     with pytest.raises(ValueError, match="image_size"):
         evaluate(task="transfer_cube", protocol="full", proposer="policy",

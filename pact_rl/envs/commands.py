@@ -41,7 +41,8 @@ def expand_commands(chunk: torch.Tensor, last: torch.Tensor, stride: int) -> tor
         return chunk
     prev = torch.cat([last[:, None].to(chunk), chunk[:, :-1]], 1)                   # c_{j-1}: [B, H, A]
     frac = torch.arange(1, stride + 1, dtype=chunk.dtype, device=chunk.device) / stride  # i / S: [S]
-    out = prev[:, :, None] + frac[None, None, :, None] * (chunk - prev)[:, :, None]  # [B, H, S, A]
+    # lerp is exact at weight 1: the last env command of interval j is c_j itself
+    out = torch.lerp(prev[:, :, None], chunk[:, :, None], frac[None, None, :, None])  # [B, H, S, A]
     return out.reshape(chunk.shape[0], -1, chunk.shape[2])
 
 

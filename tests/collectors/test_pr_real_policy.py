@@ -19,6 +19,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from pact_rl import pretrained
 from pact_rl.collectors.execution import make_batched_env, make_executor
+from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
 from pact_rl.collectors.planner import ProposalReviewPlanner, to_uint8
 from pact_rl.collectors.proposers import ATTEMPT_KEY, CHUNK_KEY, forecast_key
 from pact_rl.collectors.review import ReviewAnswer, Reviewer
@@ -39,7 +40,7 @@ def policy():
 
 @pytest.fixture(scope="module")
 def env(policy):
-    env = make_batched_env("transfer_cube", 1, cameras=(CAM,), image_size=96, max_steps=64,
+    env = make_batched_env("transfer_cube", 1, cameras=(CAM,), image_size=96, max_steps=200,
                            history=policy[0].history_spec)
     yield env
     env.close()
@@ -151,10 +152,11 @@ def test_executed_actions_are_the_approved_attempts_first_k(policy, env):
     capture = Capture(pol, gen)
     executor = make_executor(capture, "pr", action_dim=14, reviewer=ResampleReviewer(capture), cameras=(CAM,),
                              keep_previews=True)
-    td = env.rollout(9, executor, break_when_any_done=False)
-    assert td.shape == (1, 9)
-    # decision 1 at step 0: three proposals (attempts 0, 1, 2) on the same observation; decision 2 at step 8
-    assert [(c["step"][0], c["attempt"][0]) for c in capture.calls] == [(0, 0), (0, 1), (0, 2), (8, 0)]
+    S = pol.action_stride  # 8 approved policy steps = 8*S env steps
+    td = env.rollout(8 * S + 1, executor, break_when_any_done=False)
+    assert td.shape == (1, 8 * S + 1)
+    # decision 1 at step 0: three proposals (attempts 0, 1, 2) on the same observation; decision 2 at step 8S
+    assert [(c["step"][0], c["attempt"][0]) for c in capture.calls] == [(0, 0), (0, 1), (0, 2), (8 * S, 0)]
     hist = [c["input"]["history", "image", CAM] for c in capture.calls[:3]]
     assert all(torch.equal(h, hist[0]) for h in hist)
     chunks = [c["chunk"][0] for c in capture.calls]
@@ -163,16 +165,19 @@ def test_executed_actions_are_the_approved_attempts_first_k(policy, env):
         assert (chunks[i] - chunks[j]).abs().max() > 1e-3, (i, j)
         assert not torch.equal(capture.calls[i]["forecast"], capture.calls[j]["forecast"])
     actions = td["action"][0]
-    # the env received the approved (third) proposal's first 8 actions, then the next decision's first
-    torch.testing.assert_close(actions[:8], chunks[2][:8], rtol=0, atol=0)
-    torch.testing.assert_close(actions[8], chunks[3][0], rtol=0, atol=0)
+    # the env received the approved (third) proposal's first 8 commands, expanded to 8S env commands
+    # from the start pose, then the next decision's first
+    env_cmds = [expand_commands(c["chunk"], c["input"][LAST_COMMAND_KEY], S)[0] for c in capture.calls]
+    torch.testing.assert_close(actions[:8 * S], env_cmds[2][:8 * S], rtol=0, atol=0)
+    torch.testing.assert_close(actions[S - 1:8 * S:S], chunks[2][:8], rtol=0, atol=0)
+    torch.testing.assert_close(actions[8 * S], env_cmds[3][0], rtol=0, atol=0)
     for rejected in (0, 1):
-        assert (actions[:8] - chunks[rejected][:8]).abs().max() > 1e-3
-    assert td["approved_k"][0].reshape(-1).tolist() == [8] * 8 + [16]
-    assert td["pr", "proposals"][0, 0].item() == 3 and td["pr", "proposals"][0, 8].item() == 1
-    assert td["counter"][0].reshape(-1).tolist()[:9] == [1, 2, 3, 4, 5, 6, 7, 8, 1]
+        assert (actions[:8 * S] - env_cmds[rejected][:8 * S]).abs().max() > 1e-3
+    assert td["approved_k"][0].reshape(-1).tolist() == [8] * (8 * S) + [16]
+    assert td["pr", "proposals"][0, 0].item() == 3 and td["pr", "proposals"][0, 8 * S].item() == 1
+    assert td["counter"][0].reshape(-1).tolist() == [*range(1, 8 * S + 1), 1]
     # nothing of the rejected proposals was executed: one physics step per env step
-    assert td["next", "sim", "step"][0].reshape(-1).tolist() == list(range(1, 10))
+    assert td["next", "sim", "step"][0].reshape(-1).tolist() == list(range(1, 8 * S + 2))
     # the planner's record of the decision
     d = executor.actor.log.get(int(td["pr", "decision"][0, 0]))
     assert (d.step, d.k, d.proposals, d.aborted) == (0, 8, 3, False)
@@ -187,13 +192,13 @@ def test_executed_actions_are_the_approved_attempts_first_k(policy, env):
     rep = SimReplayer("transfer_cube", cameras=(), max_steps=64)
     try:
         start = (td["episode_seed"][0, 0], td["sim", "state"][0, 0], td["sim", "step"][0, 0])
-        reached = td["next", "sim", "state"][0, 7].numpy()
+        reached = td["next", "sim", "state"][0, 8 * S - 1].numpy()
         rep.restore(*start)
-        rep.rollout(chunks[2][:8].double().numpy())
+        rep.rollout(env_cmds[2][:8 * S].double().numpy())
         np.testing.assert_allclose(rep.env._get_physics_state(), reached, rtol=0, atol=1e-9)
         for rejected in (0, 1):
             rep.restore(*start)
-            rep.rollout(chunks[rejected][:8].double().numpy())
+            rep.rollout(env_cmds[rejected][:8 * S].double().numpy())
             assert np.abs(rep.env._get_physics_state() - reached).max() > 1e-6
     finally:
         rep.close()

@@ -151,7 +151,7 @@ def test_bad_privileged_is_a_clear_error(rv, env):
     p = privileged(env, np.zeros((16, 14)))
     with pytest.raises(ValueError, match=r"missing keys \['sim_state'\]"):
         rv.label_prefixes({k: v for k, v in p.items() if k != "sim_state"})
-    with pytest.raises(ValueError, match=r"\[16, d_a\], got shape \[8, 14\]"):
+    with pytest.raises(ValueError, match=r"\[16 \* action_stride = 16, d_a\], got shape \[8, 14\]"):
         rv.label_prefixes(dict(p, actions=np.zeros((8, 14))))
     with pytest.raises(ValueError, match="collision_threshold"):
         ReplayReviewer(collision_threshold=0)

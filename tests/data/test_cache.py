@@ -143,7 +143,7 @@ def test_no_video_decoded_after_the_build(dataset, tmp_path, monkeypatch):
     assert not cache.built
     sampler = WindowSampler(CachedFrameSource(cache, dataset), WindowSpec(history=3, horizon=4),
                             batch_size=16, seed=0)
-    assert sum(b.batch_size[0] for b in sampler) == sum(n - 4 for n in LENGTHS)
+    assert sum(b.batch_size[0] for b in sampler) == sum(LENGTHS)  # every frame a current frame
 
 
 def test_features_equal_encoder_of_decoded_frames(dataset, tmp_path):
