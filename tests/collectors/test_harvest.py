@@ -286,7 +286,7 @@ def test_real_policy_harvest_has_decoded_previews(tmp_path):
     out = tmp_path / "h"
     rec = harvest_proposals(out=out, proposer="policy", proposer_options={"checkpoint": "tiny-transfer-cube",
                                                                           "bf16": True},
-                            episodes=1, seed=1000, per_episode=0, max_steps=32, progress=False)
+                            episodes=1, seed=1000, per_episode=0, max_steps=65, progress=False)
     loaded = load_proposals(out)
     assert rec["proposals"] == len(loaded) == 2 and rec["invalid"] == 0
     for p in loaded:
@@ -296,7 +296,10 @@ def test_real_policy_harvest_has_decoded_previews(tmp_path):
         assert prev.dtype == np.uint8 and prev.shape == (16, 3, 96, 96)
         assert p.current["top"].shape == (3, 96, 96)
         assert prev.std() > 1  # decoded images, not a constant fill
-        assert p.privileged["actions"].shape == (16, 14) and np.isfinite(p.privileged["actions"]).all()
+        # the env-rate commands of the shipped policy's chunk (action_stride 4: 16 x 4 env commands)
+        stride = p.privileged["action_stride"]
+        assert stride == 4 and p.privileged["actions"].shape == (16 * stride, 14)
+        assert np.isfinite(p.privileged["actions"]).all()
     # the decision at step 0 sees the episode's first frame
     env = make_env(TASK, cameras=("top",), image_size=96, seed=1000)
     first = env.reset()["observation", "image", "top"].numpy()

@@ -39,10 +39,11 @@ POLICY = "tiny-transfer-cube"
 TASK = "transfer_cube"
 CAMERAS = ("top",)
 IMAGE_SIZE = 96
-MAX_STEPS = 300
+MAX_STEPS = 400
 SEEDS = (0, 1)
 PROTOCOLS = ("pr", "full")
-STEPS = 64
+# three decisions of the shipped policy (action_stride 4: 64 env steps per full chunk)
+STEPS = 129
 # Precision. The shipped weights (stored bf16, loaded into float32 modules) run with bf16 autocast
 # off here: in bf16 the noise of a different CPU kernel path is as large as a real behaviour change,
 # in float32 it is ~4 orders smaller. Measured with `python -m tests.regression.record --measure`

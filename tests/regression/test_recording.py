@@ -21,8 +21,9 @@ import pytest
 from pact_rl.collectors.review import ReviewAnswer, Reviewer
 from tests.regression import shipped as S
 
-MAX_STEPS = 40
+MAX_STEPS = 100  # two decisions of the shipped policy (64 env steps per full chunk at S = 4)
 CAM = "top"
+STRIDE = 4  # the shipped policy's action_stride: preview h is the frame at t + h * STRIDE
 
 
 class VetoFirstProposal(Reviewer):
@@ -89,6 +90,7 @@ def episode(tmp_path_factory):
                     episodes=1, seed=0, workers=1, out=str(out), record=True, max_steps=MAX_STEPS,
                     cameras=(CAM,), image_size=S.IMAGE_SIZE, progress=False)
     ep = info["episodes"][0]
+    assert info["action_stride"] == STRIDE
     return ep, _read(out / ep["recording"]), out / ep["recording"]
 
 
@@ -117,15 +119,15 @@ def test_forecast_previews_at_step_plus_h(episode):
         for h in (4, 8, 12, 16):
             preview = _at(rows, f"review/attempt{n}/h{h}/{CAM}", t)
             assert len(preview) == 1 and preview[0].shape == (S.IMAGE_SIZE, S.IMAGE_SIZE, 3)
-            # the settled proposal's preview h is on forecast/<cam> at step t + h
-            assert any(np.array_equal(f, preview[0]) for f in _at(rows, f"forecast/{CAM}", t + h)), (t, h)
+            # the settled proposal's preview h is on forecast/<cam> at step t + h·S
+            assert any(np.array_equal(f, preview[0]) for f in _at(rows, f"forecast/{CAM}", t + h * STRIDE)), (t, h)
             assert not np.array_equal(preview[0], _at(rows, f"cameras/{CAM}", t)[0])  # decoded, not a copy
             if n > 1 and h == 4:  # the vetoed first proposal forecast something else
                 (first,) = _at(rows, f"review/attempt1/h{h}/{CAM}", t)
                 assert not np.array_equal(first, preview[0])
-                assert not any(np.array_equal(f, first) for f in _at(rows, f"forecast/{CAM}", t + h))
+                assert not any(np.array_equal(f, first) for f in _at(rows, f"forecast/{CAM}", t + h * STRIDE))
     forecast_steps = {s for s, _ in rows[f"forecast/{CAM}"]}
-    assert forecast_steps == {d["step"] + h for d in ep["decisions"] for h in (4, 8, 12, 16)}
+    assert forecast_steps == {d["step"] + h * STRIDE for d in ep["decisions"] for h in (4, 8, 12, 16)}
 
 
 def test_review_log_and_executed_attempt(episode):
@@ -144,11 +146,12 @@ def test_review_log_and_executed_attempt(episode):
             assert got == want, (t, line, a["statuses"])
             assert f"k={a['k']}" in line
         assert _at(rows, "review/k", t) == [float(k)]
-        # the executed actions are the approved prefix of the settled (last) proposal: at each step
-        # the last action/proposed row logged is that of the decision then executing
+        # the executed actions are the approved prefix of the settled (last) proposal: command j is
+        # logged at the env step that ends its interval, t + S(j+1) - 1, and the env executed it there
         nxt = ep["decisions"][i + 1]["step"] if i + 1 < len(ep["decisions"]) else ep["steps"]
-        assert nxt - t == (k if i + 1 < len(ep["decisions"]) else min(k, ep["steps"] - t))
-        for s in range(t, nxt):
+        span = k * STRIDE
+        assert nxt - t == (span if i + 1 < len(ep["decisions"]) else min(span, ep["steps"] - t))
+        for s in range(t + STRIDE - 1, nxt, STRIDE):
             proposed = np.array([_at(rows, f"action/proposed/{j}", s)[-1] for j in S.JOINTS])
             np.testing.assert_allclose(executed[s], proposed, atol=1e-6, err_msg=f"step {s}")
 

@@ -1,7 +1,7 @@
 """The shipped checkpoint's closed-loop behaviour has not changed.
 
 ``tiny-transfer-cube`` runs in a ``torchrl.collectors.Collector`` (our executors over
-``make_batched_env(..., seed=S)``) for 64 steps on seeds 0 and 1, under Proposal Review with its
+``make_batched_env(..., seed=S)``) for 129 steps (three decisions at action_stride 4) on seeds 0 and 1, under Proposal Review with its
 learned reviewer and under Full. Compared with ``tests/regression/shipped_record.json``: the review
 statuses ``("pr", "status")``, k (``"approved_k"`` at decision starts, ``"counter" == 1``) and the
 proposals per decision exactly; the executed ``"action"`` and the observed joint state within
