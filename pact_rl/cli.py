@@ -462,34 +462,20 @@ def recipe_epilog(module, name: str) -> str:
                       *(f"  {k:<{width}} = {json.dumps(v)}" for k, v in rows)])
 
 
-def _name_parsers(module, name: str, prog: str) -> None:
-    """Make the top-level argument parser the recipe builds say ``prog`` (usage, errors) and end its
-    ``--help`` with the config defaults: the recipe's ``argparse`` is swapped for a copy whose
-    ``ArgumentParser`` does that (the recipe module is this command's own, freshly loaded)."""
-    import types
-
-    class RecipeParser(argparse.ArgumentParser):
-        def __init__(self, *args, **kwargs):
-            if not args and "prog" not in kwargs:  # subparsers get their prog from their parent
-                kwargs["prog"] = prog
-                kwargs.setdefault("formatter_class", _RecipeHelpFormatter)
-                epilog = recipe_epilog(module, name)
-                kwargs["epilog"] = f"{kwargs['epilog']}\n\n{epilog}" if kwargs.get("epilog") else epilog
-            super().__init__(*args, **kwargs)
-
-    if getattr(module, "argparse", None) is argparse:
-        shim = types.ModuleType("argparse")
-        shim.__dict__.update(vars(argparse))
-        shim.ArgumentParser = RecipeParser
-        module.argparse = shim
-    if getattr(module, "ArgumentParser", None) is argparse.ArgumentParser:
-        module.ArgumentParser = RecipeParser
+def recipe_parser(module, name: str, prog: str) -> argparse.ArgumentParser:
+    """The recipe's own parser (its ``build_parser()``) named ``prog``, its ``--help`` ending with
+    every config key's default."""
+    parser = module.build_parser()
+    parser.prog = prog
+    parser.formatter_class = _RecipeHelpFormatter
+    epilog = recipe_epilog(module, name)
+    parser.epilog = f"{parser.epilog}\n\n{epilog}" if parser.epilog else epilog
+    return parser
 
 
 def load_recipe(name: str, *, prog: str | None = None):
-    """Import ``recipes/<name>.py`` (``recipes_dir()``) as module ``name``, as the recipe tests do; with
-    ``prog``, the parser it builds is named ``prog`` and its ``--help`` lists the config defaults. A
-    missing recipe is a ``SystemExit`` naming the path looked at."""
+    """Import ``recipes/<name>.py`` (``recipes_dir()``) as module ``name``, as the recipe tests do. A
+    missing recipe is a ``SystemExit`` naming the path looked at (``prog`` names the command)."""
     path = recipes_dir() / f"{name}.py"
     if not path.is_file():
         raise SystemExit(f"{prog or 'pact-rl'}: error: no recipe {path}: the train-* commands run the recipes of "
@@ -503,18 +489,18 @@ def load_recipe(name: str, *, prog: str | None = None):
     except BaseException:
         sys.modules.pop(name, None)
         raise
-    if prog:
-        _name_parsers(module, name, prog)
     return module
 
 
 def run_recipe(command: str, argv: list[str]) -> int:
-    """``pact-rl train-*``: the recipe's ``cli(argv)`` (else ``main(argv)``) on the arguments as given."""
-    module = load_recipe(RECIPE_COMMANDS[command], prog=f"pact-rl {command}")
-    entry = getattr(module, "cli", None) or getattr(module, "main", None)
-    if not callable(entry):
-        raise SystemExit(f"pact-rl {command}: error: {module.__file__} has neither cli(argv) nor main(argv)")
-    result = entry(list(argv))
+    """``pact-rl train-*``: the recipe's ``cli(argv, parser)`` on the arguments as given, with the
+    recipe's own ``build_parser()`` named ``pact-rl <command>`` (:func:`recipe_parser`)."""
+    prog = f"pact-rl {command}"
+    module = load_recipe(RECIPE_COMMANDS[command], prog=prog)
+    entry, build = getattr(module, "cli", None), getattr(module, "build_parser", None)
+    if not (callable(entry) and callable(build)):
+        raise SystemExit(f"{prog}: error: {module.__file__} needs cli(argv, parser) and build_parser()")
+    result = entry(list(argv), parser=recipe_parser(module, RECIPE_COMMANDS[command], prog))
     return result if isinstance(result, int) and not isinstance(result, bool) else 0
 
 

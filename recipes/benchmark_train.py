@@ -29,9 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -43,11 +41,9 @@ INSTRUCTION = "pick up the red cube with the right arm and hand it over to the l
 
 
 def _train_wam():
-    spec = importlib.util.spec_from_file_location("train_wam", HERE / "train_wam.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("train_wam", module)
-    spec.loader.exec_module(module)
-    return module
+    from pact_rl.cli import load_recipe  # the one recipe loader (pact-rl train-*, the tests)
+
+    return load_recipe("train_wam")
 
 
 # The recipe before issue 12's speed work: every field that changed, set back.

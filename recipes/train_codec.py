@@ -140,9 +140,9 @@ def config_to_dict(cfg: TrainCodecConfig) -> dict:
 apply_override = training.apply_override
 
 
-def parse_config(argv=None) -> tuple[TrainCodecConfig, bool]:
-    """(config, resume) from the command line: ``--config`` file (default the JSON beside this
-    script), then ``--set KEY=VALUE`` overrides, then the plain flags."""
+def build_parser() -> argparse.ArgumentParser:
+    """The recipe's flags (``pact-rl train-codec`` configures the same parser: its name, the
+    config defaults in ``--help``)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="JSON config file")
     p.add_argument("--root", help="dataset directory (data.root)")
@@ -154,6 +154,14 @@ def parse_config(argv=None) -> tuple[TrainCodecConfig, bool]:
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set optim.lr=1e-3 (repeatable)")
+    return p
+
+
+def parse_config(argv=None, parser: argparse.ArgumentParser | None = None) -> tuple[TrainCodecConfig, bool]:
+    """(config, resume) from the command line: ``--config`` file (default the JSON beside this
+    script), then ``--set KEY=VALUE`` overrides, then the plain flags (``parser``: default
+    :func:`build_parser`)."""
+    p = parser or build_parser()
     a = p.parse_args(argv)
     d = config_to_dict(TrainCodecConfig())
     if a.config:
@@ -494,8 +502,8 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
             "images_per_s": images_per_s}
 
 
-def cli(argv=None) -> dict:
-    cfg, resume = parse_config(argv)
+def cli(argv=None, parser: argparse.ArgumentParser | None = None) -> dict:
+    cfg, resume = parse_config(argv, parser)
     return main(cfg, resume=resume)
 
 

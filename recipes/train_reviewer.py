@@ -133,10 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def parse_config(argv=None) -> TrainReviewerConfig:
+def parse_config(argv=None, parser: argparse.ArgumentParser | None = None) -> TrainReviewerConfig:
     """The config from the command line: ``--config`` file (default the JSON beside this script),
-    then ``--set KEY=VALUE`` overrides, then the plain flags."""
-    p = build_parser()
+    then ``--set KEY=VALUE`` overrides, then the plain flags (``parser``: default :func:`build_parser`)."""
+    p = parser or build_parser()
     a = p.parse_args(argv)
     d = config_to_dict(TrainReviewerConfig())
     if a.config:
@@ -498,7 +498,7 @@ def score(reviewer_dir, proposals: str, out: str | None = None) -> dict:
     return result
 
 
-def cli(argv=None) -> dict:
+def cli(argv=None, parser: argparse.ArgumentParser | None = None) -> dict:
     if argv is None:
         import sys
 
@@ -518,7 +518,7 @@ def cli(argv=None) -> dict:
         p.add_argument("--json", default=None)
         a = p.parse_args(argv)
         return score(a.score, a.proposals, a.json)
-    return main(parse_config(argv))
+    return main(parse_config(argv, parser))
 
 
 if __name__ == "__main__":

@@ -157,9 +157,9 @@ def config_to_dict(cfg: TrainWAMConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def parse_config(argv=None) -> tuple[TrainWAMConfig, bool]:
-    """(config, resume): ``--config`` file (default the JSON beside this script), then ``--set``
-    overrides, then the plain flags."""
+def build_parser() -> argparse.ArgumentParser:
+    """The recipe's flags (``pact-rl train-wam`` configures the same parser: its name, the config
+    defaults in ``--help``)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="JSON config file")
     p.add_argument("--root", help="dataset directory (data.root)")
@@ -171,6 +171,13 @@ def parse_config(argv=None) -> tuple[TrainWAMConfig, bool]:
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set model.variant=action_only (repeatable)")
+    return p
+
+
+def parse_config(argv=None, parser: argparse.ArgumentParser | None = None) -> tuple[TrainWAMConfig, bool]:
+    """(config, resume): ``--config`` file (default the JSON beside this script), then ``--set``
+    overrides, then the plain flags (``parser``: default :func:`build_parser`)."""
+    p = parser or build_parser()
     a = p.parse_args(argv)
     d = config_to_dict(config_from_dict(json.loads(Path(a.config).read_text())))
     for item in a.set:
@@ -645,8 +652,8 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     return result
 
 
-def cli(argv=None) -> dict:
-    cfg, resume = parse_config(argv)
+def cli(argv=None, parser: argparse.ArgumentParser | None = None) -> dict:
+    cfg, resume = parse_config(argv, parser)
     return main(cfg, resume=resume, argv=argv)
 
 

@@ -1,15 +1,6 @@
-"""Import a recipe script (``recipes/<name>.py``) as a module, for the recipe tests."""
+"""Import a recipe script (``recipes/<name>.py``) as a module, for the recipe tests: the package's
+one recipe loader (``pact_rl.cli.load_recipe``, also behind ``pact-rl train-*``)."""
 
-import importlib.util
-import sys
-from pathlib import Path
+from pact_rl.cli import load_recipe
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-
-
-def load_recipe(name: str):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses resolve string annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
+__all__ = ["load_recipe"]

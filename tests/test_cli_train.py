@@ -191,3 +191,27 @@ def test_pretrained_list_shows_the_shipped_checkpoint_evaluations(monkeypatch, c
             lo, hi = e["wilson_95"]
             assert (f"eval: {e['task']} {e['protocol']} {e['successes']}/{e['episodes']} = {e['success_rate']:.1%} "
                     f"95% Wilson [{lo:.1%}, {hi:.1%}]") in out
+
+
+def test_train_commands_use_the_recipes_own_parser(monkeypatch):
+    """Issue 19 §5: ``pact-rl train-*`` configure each recipe's ``build_parser()`` (name, config
+    defaults in --help) and hand it to ``cli(argv, parser)``; the recipe module's ``argparse`` is
+    the real one (no swapped-in shim), and benchmark_train loads train_wam with the one loader."""
+    import argparse
+
+    from pact_rl import cli
+
+    for command, name in cli.RECIPE_COMMANDS.items():
+        module = cli.load_recipe(name, prog=f"pact-rl {command}")
+        assert module.argparse is argparse, command
+        parser = cli.recipe_parser(module, name, f"pact-rl {command}")
+        own = {a.dest for a in module.build_parser()._actions}
+        assert parser.prog == f"pact-rl {command}" and {a.dest for a in parser._actions} == own
+        assert "config keys and their defaults" in parser.format_help()
+    bt = cli.load_recipe("benchmark_train")
+    assert "load_recipe" in bt._train_wam.__code__.co_names
+    seen = {}
+    module = cli.load_recipe("train_wam")
+    monkeypatch.setattr(cli, "load_recipe", lambda name, prog=None: module)
+    monkeypatch.setattr(module, "cli", lambda argv, parser: seen.update(argv=argv, prog=parser.prog) or 0)
+    assert cli.run_recipe("train-wam", ["--root", "x"]) == 0 and seen == {"argv": ["--root", "x"], "prog": "pact-rl train-wam"}
