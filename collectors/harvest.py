@@ -45,6 +45,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from pact_rl.collectors.planner import IMAGE_KEY, to_uint8
 from pact_rl.collectors.proposers import CHUNK_KEY, HORIZON, forecast_key
+from pact_rl.collectors.planner import proposer_stride
 from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
 
 __all__ = ["HARVEST_FORMAT", "HarvestingProposer", "harvest_proposals", "relabel_proposals", "add_harvest_parser",
@@ -75,7 +76,7 @@ class HarvestingProposer(TensorDictModuleBase):
         self.cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
         self.staging = Path(staging)
         self.staging.mkdir(parents=True, exist_ok=True)
-        self.action_stride = int(getattr(proposer, "action_stride", 1) or 1)
+        self.action_stride = proposer_stride(proposer)  # the planners' rule: its own, or its history's
         self.in_keys = list(dict.fromkeys([*proposer.in_keys, "language_instruction",
                                            *((*IMAGE_KEY, c) for c in self.cameras), *_SIM_KEYS,
                                            *([LAST_COMMAND_KEY] if self.action_stride > 1 else [])]))
