@@ -83,7 +83,13 @@ class JointFlowSampler(TensorDictModuleBase):
                                                   one per camera, ``joint`` only
 
     Every call draws fresh Gaussian noise, so calling again on the same context is a joint
-    resample. ``visual_auxiliary`` and ``action_only`` integrate the action positions only (their
+    resample. A caller that needs the exact starting noise ``X^0`` (a regression test replaying
+    recorded inputs, best-of-N with shared draws) passes it instead:
+
+        optional ``("flow", "noise", "action")``   float ``[B, T, d_a]`` normalized action noise
+        optional ``("flow", "noise", "latents")``  float ``[B, T, V, K, d_v]``, ``joint`` only
+
+    (both or neither for ``joint``); :meth:`draw_noise` draws them as a call would. ``visual_auxiliary`` and ``action_only`` integrate the action positions only (their
     mask makes the action velocities independent of the visual positions, so this is the same
     answer at a fraction of the cost). Sampling builds no autograd graph unless asked: wrap calls in
     ``torch.no_grad()`` (TorchRL collectors do) for inference; bf16 works under ``torch.autocast``
@@ -119,6 +125,8 @@ class JointFlowSampler(TensorDictModuleBase):
     """
 
     context_hidden_key = ("context", "hidden")
+    noise_action_key = ("flow", "noise", "action")
+    noise_latents_key = ("flow", "noise", "latents")
     context_mask_key = ("context", "mask")
     action_chunk_key = ("vla_action", "chunk")
     forecast_latents_key = ("forecast", "latents")
@@ -155,19 +163,47 @@ class JointFlowSampler(TensorDictModuleBase):
         self.out_keys = [self.action_chunk_key] + (
             [join_key(self.forecast_latents_key, c) for c in self.cameras] if self.joint else [])
 
-    def sample(self, hidden: torch.Tensor, mask: torch.Tensor,
-               generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Normalized samples ``(Ā [B, T, d_a], Z̄ [B, T, V, K, d_v] or None)``, float32, from contexts
-        ``hidden [B, L_c, D_c]`` / ``mask [B, L_c]``. ``Z̄`` is ``None`` unless the variant is ``joint``."""
-        flow, cfg = self.flow, self.flow.config
-        check_context(hidden, mask, cfg.context_dim, (repr(self.context_hidden_key), repr(self.context_mask_key)))
-        generator = self.generator if generator is None else generator
-        B, device = hidden.shape[0], hidden.device
-        T, V, K = cfg.horizon, cfg.num_views, cfg.latent_tokens
-        # fresh noise, actions first, then latents (so a seeded generator fixes both)
-        state = [torch.randn(B, T, cfg.action_dim, generator=generator, device=device)]
+    def noise_shapes(self, batch: int) -> tuple[tuple[int, ...], ...]:
+        """Shapes of the starting noise of ``batch`` proposals: actions, then (``joint``) latents."""
+        cfg = self.flow.config
+        shapes = ((batch, cfg.horizon, cfg.action_dim),)
         if self.joint:
-            state.append(torch.randn(B, T, V, K, cfg.latent_dim, generator=generator, device=device))
+            shapes += ((batch, cfg.horizon, cfg.num_views, cfg.latent_tokens, cfg.latent_dim),)
+        return shapes
+
+    def draw_noise(self, batch: int, generator: torch.Generator | None = None,
+                   device=None) -> tuple[torch.Tensor, ...]:
+        """The starting noise ``X^0`` a call draws: actions first, then latents (so a seeded
+        generator fixes both), from ``generator`` (default the sampler's own)."""
+        generator = self.generator if generator is None else generator
+        return tuple(torch.randn(*s, generator=generator, device=device) for s in self.noise_shapes(batch))
+
+    def _check_noise(self, noise, batch: int) -> tuple[torch.Tensor, ...]:
+        want = self.noise_shapes(batch)
+        names = (repr(self.noise_action_key), repr(self.noise_latents_key))
+        noise = tuple(noise)
+        if len(noise) != len(want):
+            raise ValueError(f"noise: expected {len(want)} tensor(s) {list(names[:len(want)])} of shapes "
+                             f"{[list(s) for s in want]}, got {len(noise)}")
+        for name, n, s in zip(names, noise, want):
+            if not isinstance(n, torch.Tensor) or tuple(n.shape) != s or not n.is_floating_point():
+                got = f"{n.dtype} {list(n.shape)}" if isinstance(n, torch.Tensor) else type(n).__name__
+                raise ValueError(f"{name}: expected float noise of shape {list(s)}, got {got}")
+        return tuple(n.to(torch.float32) for n in noise)
+
+    def sample(self, hidden: torch.Tensor, mask: torch.Tensor, generator: torch.Generator | None = None,
+               noise: Sequence[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Normalized samples ``(Ā [B, T, d_a], Z̄ [B, T, V, K, d_v] or None)``, float32, from contexts
+        ``hidden [B, L_c, D_c]`` / ``mask [B, L_c]``. ``Z̄`` is ``None`` unless the variant is ``joint``.
+        ``noise``: the starting state ``X^0`` (:meth:`draw_noise`'s layout); default fresh draws."""
+        flow = self.flow
+        check_context(hidden, mask, flow.config.context_dim,
+                      (repr(self.context_hidden_key), repr(self.context_mask_key)))
+        B, device = hidden.shape[0], hidden.device
+        if noise is None:
+            state = list(self.draw_noise(B, generator, device))
+        else:
+            state = [n.to(device) for n in self._check_noise(noise, B)]
         context = flow.precompute_context(hidden, mask) if self.reuse_context_kv else None
 
         def velocity(x: tuple[torch.Tensor, ...], s: float) -> tuple[torch.Tensor, ...]:
@@ -181,7 +217,15 @@ class JointFlowSampler(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         hidden = get_entry(tensordict, self.context_hidden_key, "the context h_t [B, L_c, D_c]")
         mask = get_entry(tensordict, self.context_mask_key, "the context mask [B, L_c] bool")
-        actions, latents = self.sample(hidden, mask)
+        noise = [tensordict.get(k, None) for k in (self.noise_action_key, self.noise_latents_key)]
+        if noise[0] is None and noise[1] is None:
+            noise = None
+        else:
+            noise = noise[: 2 if self.joint else 1]
+            if any(n is None for n in noise):
+                raise KeyError(f"{self.noise_action_key} and {self.noise_latents_key}: pass both for the "
+                               f"joint variant, or neither (fresh draws)")
+        actions, latents = self.sample(hidden, mask, noise=noise)
         if self.action_normalizer is not None:
             actions = self.action_normalizer.denormalize(actions)
         tensordict.set(self.action_chunk_key, actions)

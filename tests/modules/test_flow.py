@@ -368,6 +368,30 @@ def test_kv_reuse_gives_the_same_samples():
     assert (again["vla_action", "chunk"] - outs[0]["vla_action", "chunk"]).abs().max() > 1e-3
 
 
+def test_sampler_takes_recorded_noise():
+    """("flow", "noise", ...) given in the input replaces the draw: the generator's own draw passed
+    explicitly reproduces a seeded call bit for bit, other noise changes the sample; bad noise is
+    refused naming its key."""
+    flow = small_model().eval()
+    hidden, mask = context(2, flow.config)
+    sampler = JointFlowSampler(flow, cameras=CAMS, generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        seeded = sampler(TensorDict({"context": {"hidden": hidden, "mask": mask}}, [2]))
+        noise = sampler.draw_noise(2, torch.Generator().manual_seed(7))
+        assert [tuple(n.shape) for n in noise] == list(sampler.noise_shapes(2))
+        given = sampler(TensorDict({"context": {"hidden": hidden, "mask": mask},
+                                    "flow": {"noise": {"action": noise[0], "latents": noise[1]}}}, [2]))
+        other = sampler(TensorDict({"context": {"hidden": hidden, "mask": mask},
+                                    "flow": {"noise": {"action": -noise[0], "latents": noise[1]}}}, [2]))
+    for key in [("vla_action", "chunk")] + [("forecast", "latents", c) for c in CAMS]:
+        assert torch.equal(seeded[key], given[key]), key
+    assert (other["vla_action", "chunk"] - seeded["vla_action", "chunk"]).abs().max() > 1e-3
+    with pytest.raises(KeyError, match=r"pass both for the joint variant, or neither"):
+        sampler(TensorDict({"context": {"hidden": hidden, "mask": mask}, "flow": {"noise": {"action": noise[0]}}}, [2]))
+    with pytest.raises(ValueError, match=r"\('flow', 'noise', 'latents'\): expected float noise of shape"):
+        sampler.sample(hidden, mask, noise=(noise[0], noise[1][:, :2]))
+
+
 @pytest.mark.parametrize("variant", ["visual_auxiliary", "action_only"])
 def test_sampler_skips_visual_positions(variant):
     """visual_auxiliary / action_only integrate actions only; for visual_auxiliary that equals integrating the

@@ -1,27 +1,20 @@
-"""The shipped checkpoint's closed-loop behaviour has not changed.
+"""The shipped checkpoint's behaviour has not changed: the two layers of ``shipped.py``.
 
-``tiny-transfer-cube`` runs in a ``torchrl.collectors.Collector`` (our executors over
-``make_batched_env(..., seed=S)``) for 129 steps (three decisions at action_stride 4) on seeds 0 and 1, under Proposal Review with its
-learned reviewer and under Full. Compared with ``tests/regression/shipped_record.json``: the review
-statuses ``("pr", "status")``, k (``"approved_k"`` at decision starts, ``"counter" == 1``) and the
-proposals per decision exactly; the executed ``"action"`` and the observed joint state within
-``ACTION_ATOL`` (``tests/regression/shipped.py`` says how it was measured). A failure names the run,
-the first differing decision or step and both values.
+Layer 1 (recorded inputs, per decision): the planner — policy, learned reviewer, controller,
+command expansion — on every recorded decision's inputs and noise, in float32, against the record
+within tolerances measured across kernel paths; and the simulator on the recorded physics states
+and commands. Layer 2 (the closed loop): the same ``Collector`` runs from reset to the episode's
+end; decisions on the record's inputs must match exactly, the first decision's span within
+``FIRST_ATOL``, then the outcome (success, highest stage, end step within ``STEP_TOL``).
 
 After a deliberate change of model, sampler, controller, env or reviewer, re-record on purpose::
 
     MUJOCO_GL=egl .venv/bin/python -m tests.regression.record
 
-(``--reviewer-checkpoint PATH`` records against another reviewer; ``--measure`` prints the
-run-to-run and bf16/fp32 differences the tolerance rests on.) The record names the reviewer it was
-made with and its weights digest: the one shipped in ``pact_rl/pretrained/tiny-transfer-cube/reviewer/``
-(a record made against a local stand-in, e.g. ``runs/pr/reviewer_dev/reviewer``, fails the PR
-test once a shipped reviewer is there, asking for the re-record above; new shipped weights fail it
-on the digest).
+The record names the reviewer it was made with and its weights digest, and the CPU it was made on.
 """
 
-import json
-from pathlib import Path
+import copy
 
 import pytest
 
@@ -29,16 +22,17 @@ from tests.regression import shipped as S
 
 
 @pytest.fixture(scope="module")
-def record():
-    if not S.RECORD.is_file():
-        pytest.fail(f"no {S.RECORD.name}: record it with `{S.RERECORD}`")
-    rec = json.loads(S.RECORD.read_text())
+def recorded():
+    if not S.RECORD.is_file() or not S.INPUTS.is_file():
+        pytest.fail(f"no {S.RECORD.name} / {S.INPUTS.name}: record them with `{S.RERECORD}`")
+    rec, store = S.load_record()
     assert rec.get("format") == S.RECORD_FORMAT, f"{S.RECORD.name}: format {rec.get('format')!r}; `{S.RERECORD}`"
-    setup = {k: rec.get(k) for k in ("policy", "task", "steps", "seeds", "protocols", "bf16", "max_steps", "image_size")}
-    now = dict(policy=S.POLICY, task=S.TASK, steps=S.STEPS, seeds=list(S.SEEDS), protocols=list(S.PROTOCOLS),
-               bf16=S.BF16, max_steps=S.MAX_STEPS, image_size=S.IMAGE_SIZE)
+    setup = {k: rec.get(k) for k in ("policy", "task", "seeds", "protocols", "max_steps", "image_size")}
+    now = dict(policy=S.POLICY, task=S.TASK, seeds=list(S.SEEDS), protocols=list(S.PROTOCOLS),
+               max_steps=S.MAX_STEPS, image_size=S.IMAGE_SIZE)
     assert setup == now, f"the record was made with {setup}, the test runs {now}: re-record with `{S.RERECORD}`"
-    return rec
+    assert rec["bf16"]["enabled"] is S.BF16
+    return rec, store
 
 
 @pytest.fixture(scope="module")
@@ -48,68 +42,111 @@ def policy():
 
 
 @pytest.fixture(scope="module")
-def reviewer(record):
+def reviewer(recorded):
     from pact_rl import pretrained
 
-    label = record["reviewer"]["checkpoint"]
+    rec, _ = recorded
+    label = rec["reviewer"]["checkpoint"]
     if label != S.POLICY and pretrained.has_reviewer(S.POLICY):
         pytest.fail(f"the record was made against the reviewer {label}, and {S.POLICY} now ships its own: "
                     f"re-record against it with `{S.RERECORD}`")
-    path = S.reviewer_path(label)
-    if label != S.POLICY and not Path(path).exists():
-        pytest.skip(f"the record's reviewer {label} is not in this checkout (runs/ is not tracked); "
-                    f"re-record against the shipped reviewer with `{S.RERECORD}`")
-    rev = S.load_reviewer(path)
+    rev = S.load_reviewer(S.reviewer_path(label))
     digest = S.reviewer_digest(rev)
-    assert digest == record["reviewer"]["digest"], (
+    assert digest == rec["reviewer"]["digest"], (
         f"the reviewer {label} has other weights than the record's (digest {digest} != "
-        f"{record['reviewer']['digest']}): re-record on purpose with `{S.RERECORD}`")
+        f"{rec['reviewer']['digest']}): re-record on purpose with `{S.RERECORD}`")
     return rev
 
 
-def _check(record, policy, protocol, reviewer=None):
+def _fail(what: str, rec: dict, problems: list[str]) -> None:
+    hint = ""
+    if S.policy_fingerprints() != rec["policy_fingerprints"]:
+        hint = (f"\n(the shipped weights changed: fingerprints {S.policy_fingerprints()} vs recorded "
+                f"{rec['policy_fingerprints']})")
+    pytest.fail(f"{what} differs from {S.RECORD.name} (recorded on {rec['cpu']['model']}, "
+                f"{rec['cpu']['capability']}; now {S.cpu_info()['model']}, {S.cpu_info()['capability']}):\n"
+                + "\n".join(problems) + hint + f"\nIf the change is intended, re-record with `{S.RERECORD}`.",
+                pytrace=False)
+
+
+def test_decisions_on_recorded_inputs(recorded, policy, reviewer):
+    """Layer 1: every recorded decision, replayed on its inputs and noise, gives the record's
+    samples, p_ok, statuses, k and commands."""
+    rec, store = recorded
+    S.deterministic()
+    problems = []
+    for name, run in rec["runs"].items():
+        for i, want in enumerate(run["layer1"]):
+            problems += S.check_decision(policy, reviewer, name, i, want, store)
+    if problems:
+        _fail("the planner on recorded inputs", rec, problems)
+
+
+def test_env_on_recorded_inputs(recorded):
+    """Layer 1, the simulator: recorded commands from recorded physics states give the recorded
+    joint states."""
+    rec, store = recorded
+    problems = []
+    for name, run in rec["runs"].items():
+        for i, want in enumerate(run["layer1"]):
+            problems += S.check_env_segment(name, i, want, store)
+    if problems:
+        _fail("the simulator on recorded inputs", rec, problems)
+
+
+def _closed_loop(recorded, policy, reviewer, protocol):
+    rec, store = recorded
     S.deterministic()
     problems = []
     for seed in S.SEEDS:
         name = f"{protocol}/seed{seed}"
-        got = S.collect(policy, protocol, seed, reviewer=reviewer)
-        problems += S.compare(name, record["runs"][name], got)
+        found, report = S.check_closed_loop(policy, reviewer, name, rec["runs"][name], store)
+        assert report["on_recorded_inputs"] >= 1 or found, report  # the first decision always is
+        problems += found
     if problems:
-        hint = ""
-        if S.policy_fingerprints() != record["policy_fingerprints"]:
-            hint = (f"\n(the shipped weights changed: fingerprints {S.policy_fingerprints()} vs recorded "
-                    f"{record['policy_fingerprints']})")
-        pytest.fail(f"{protocol}: the shipped checkpoint's closed-loop behaviour differs from {S.RECORD.name}:\n"
-                    + "\n".join(problems) + hint
-                    + f"\nIf the change is intended, re-record with `{S.RERECORD}`.", pytrace=False)
+        _fail(f"{protocol}: the closed loop", rec, problems)
 
 
-def test_pr_matches_record(record, policy, reviewer):
-    _check(record, policy, "pr", reviewer)
+def test_pr_matches_record(recorded, policy, reviewer):
+    _closed_loop(recorded, policy, reviewer, "pr")
 
 
-def test_full_matches_record(record, policy):
-    _check(record, policy, "full")
+def test_full_matches_record(recorded, policy):
+    _closed_loop(recorded, policy, None, "full")
 
 
-def test_compare_reports_first_difference(record):
-    """The failure message names the first differing decision and step with both values."""
-    import copy
+def test_record_covers_every_decision(recorded):
+    """Each closed-loop decision has its layer-1 entry; a proposal's noise is recorded per attempt;
+    the record names the CPU it was made on."""
+    rec, store = recorded
+    assert rec["cpu"]["capability"] and rec["cpu"]["model"]
+    for name, run in rec["runs"].items():
+        assert [d["step"] for d in run["decisions"]] == [e["step"] for e in run["layer1"]], name
+        for d, e in zip(run["decisions"], run["layer1"]):
+            assert e["proposals"] == d["proposals"] == len(e["noise"]) == len(e["samples"])
+            for ref in (*e["inputs"]["tensors"].values(), *(r for n in e["noise"] for r in n)):
+                store.get(ref)
 
-    want = record["runs"]["pr/seed0"]
+
+def test_compare_reports_first_difference(recorded, monkeypatch):
+    """A closed-loop failure names the decision with both values, and the first step and joint
+    of the first decision's span that left the tolerance."""
+    rec, store = recorded
+    want = copy.deepcopy(rec["runs"]["full/seed0"])
     got = copy.deepcopy(want)
     got["decisions"][1]["k"] = 4
-    got["decisions"][1]["status"] = "AUUU"
     got["action"][5][2] += 0.5
-    msgs = S.compare("pr/seed0", want, got)
-    assert len(msgs) == 2, msgs
+    got["success"] = False
+
+    class FakeData:  # check_closed_loop's view of a rerun, from the edited trace
+        pass
+
+    monkeypatch.setattr(S, "collect", lambda *a, **k: (FakeData(), None, []))
+    monkeypatch.setattr(S, "trace", lambda data: got)
+    monkeypatch.setattr(S, "_inputs_equal", lambda *a: None)
+    msgs, report = S.check_closed_loop(None, None, "full/seed0", want, store)
     d1 = want["decisions"][1]
-    assert f"decision 1 differs first — recorded step {d1['step']} k={d1['k']} statuses {d1['status']}" in msgs[0]
-    assert f"now step {d1['step']} k=4 statuses AUUU" in msgs[0]
-    assert "executed action differs first at step 5, left_elbow" in msgs[1]
-    assert f"recorded {want['action'][5][2]:+.6f}" in msgs[1]
-    # a request cancelled after the veto that aborted a decision may or may not have answered
-    a = {"step": 0, "k": 0, "status": "R-A-", "proposals": 4}
-    assert S._statuses_match(a, {**a, "status": "RUA-"})
-    assert not S._statuses_match(a, {**a, "status": "UUA-"})
-    assert not S._statuses_match({**a, "k": 8, "status": "AA--"}, {**a, "k": 8, "status": "AAU-"})
+    assert any(f"decision 1 (step {d1['step']}) on the record's inputs: recorded k={d1['k']}" in m
+               and "now k=4" in m for m in msgs), msgs
+    assert any("executed action over the first decision differs first at step 5, left_elbow" in m for m in msgs), msgs
+    assert any(m.startswith("full/seed0: success recorded True, now False") for m in msgs), msgs
