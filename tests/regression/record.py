@@ -226,13 +226,15 @@ def main(argv=None) -> int:
               f"highest stage {tr['highest_stage']})")
     import torch
 
+    from pact_rl.precision import resolve_bf16
+
     record = {
         "format": S.RECORD_FORMAT,
         "recorded_with": S.RERECORD,
         "cpu": S.cpu_info(),
         "policy": S.POLICY, "policy_fingerprints": S.policy_fingerprints(),
-        "bf16": {"enabled": S.BF16, "requested": "false",
-                 "reason": "forced off: the regression compares float32 on every CPU (shipped.py)"},
+        "precision": {**resolve_bf16(S.BF16).as_dict(),
+                      "why": "the regression compares float32 on every CPU (shipped.py)"},
         "reviewer": {"checkpoint": S.reviewer_label(checkpoint), "digest": S.reviewer_digest(reviewer)},
         "task": S.TASK, "cameras": list(S.CAMERAS), "image_size": S.IMAGE_SIZE, "max_steps": S.MAX_STEPS,
         "seeds": list(S.SEEDS), "protocols": list(S.PROTOCOLS), "torch": torch.__version__,

@@ -148,15 +148,10 @@ def policy_fingerprints() -> dict:
 
 def cpu_info() -> dict:
     """The CPU a figure or a record came from: model name and torch's kernel capability."""
-    model = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"model": model, "capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__}
+    from pact_rl.precision import cpu_model
+
+    return {"model": cpu_model() or "unknown", "capability": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__}
 
 
 # ------------------------------------------------------------------------------------ taps

@@ -31,7 +31,7 @@ def recorded():
     now = dict(policy=S.POLICY, task=S.TASK, seeds=list(S.SEEDS), protocols=list(S.PROTOCOLS),
                max_steps=S.MAX_STEPS, image_size=S.IMAGE_SIZE)
     assert setup == now, f"the record was made with {setup}, the test runs {now}: re-record with `{S.RERECORD}`"
-    assert rec["bf16"]["enabled"] is S.BF16
+    assert rec["precision"]["bf16"] is S.BF16, f"the record was made with {rec['precision']}: re-record"
     return rec, store
 
 
