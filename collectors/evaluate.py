@@ -22,6 +22,10 @@ an episode whose last proposal faulted ends with ``termination = "exception"`` a
 running (``exception`` = ``"<where>: <type>: <message>"``), counts in ``technical_faults`` and
 ``loop_faults``, and the run goes on (the batched env is rebuilt after an env failure).
 
+*Precision.* ``precision`` is the proposer's bf16 choice (``pact_rl.precision.Bf16Choice``: on or
+off, what was requested — ``"auto"`` by default for the ``"policy"`` proposer — and why), ``None``
+for proposers without networks (the scripted one).
+
 *Labels.* ``reviewer`` names the reviewer that was used — ``{"name"`` (the registered name, or
 ``None`` for an object passed in)``, "class", "config"`` (its configuration, without secrets)
 ``, "privileged"}``, ``None`` for the fixed protocols — and the top-level ``privileged`` is True
@@ -31,7 +35,8 @@ or any reviewer given the simulator facts): such a result is an upper bound, not
 ``eval_info.json``::
 
     {"config": {...}, "reviewer": {"name", "class", "config", "privileged"} | None,
-     "privileged": bool, "seeds": [...], "wall_s": ...,
+     "privileged": bool, "precision": {"bf16", "requested", "reason", "device"} | None,
+     "seeds": [...], "wall_s": ...,
      "aggregate": {"episodes", "successes", "success_rate", "wilson_95": [lo, hi],
                    "terminations": {"success", "timeout", "retry_exhausted", "exception",
                                     "diverged"},
@@ -69,7 +74,7 @@ from pact_rl.envs.base import ACTION_MODES, CAMERAS, INSTRUCTION_SETS, VARIANTS,
 from pact_rl.envs.experts.evaluate import wilson_interval
 
 __all__ = ["EvalConfig", "REVIEWERS", "register_reviewer", "make_reviewer", "evaluate",
-           "episode_seeds", "reviewer_record", "summarize", "percentiles", "write_json_atomic"]
+           "episode_seeds", "reviewer_record", "precision_record", "summarize", "percentiles", "write_json_atomic"]
 
 TERMINATIONS = ("success", "timeout", "retry_exhausted", "exception", "diverged")
 
@@ -396,6 +401,13 @@ def reviewer_record(cfg: EvalConfig, reviewer, facts: bool) -> dict | None:
             "config": config, "privileged": bool(described["privileged"] or facts)}
 
 
+def precision_record(proposer) -> dict | None:
+    """``eval_info.json``'s ``precision``: the proposer's ``precision`` (a
+    ``pact_rl.precision.Bf16Choice``, e.g. ``PactWAMPolicy.precision``) as a dict, or ``None``."""
+    choice = getattr(proposer, "precision", None)
+    return choice.as_dict() if callable(getattr(choice, "as_dict", None)) else None
+
+
 def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
     """Evaluate one protocol on ``episodes`` fixed-seed episodes; returns the ``eval_info`` dict
     (also written to ``<out>/eval_info.json`` when ``out`` is set).
@@ -594,7 +606,7 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
 
     episodes = [results[i] for i in range(cfg.episodes)]
     info = {"config": cfg.to_json(), "reviewer": record,
-            "privileged": bool(record is not None and record["privileged"]),
+            "privileged": bool(record is not None and record["privileged"]), "precision": precision_record(proposer),
             "seeds": seeds, "action_stride": planner.action_stride, "wall_s": time.perf_counter() - t_start,
             "aggregate": summarize(episodes, loop_faults=loop_faults), "episodes": episodes}
     if out is not None:

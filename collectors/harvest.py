@@ -14,9 +14,10 @@ written in the saved-proposal layout of :mod:`pact_rl.collectors.diagnostics`, w
 
 Layout of ``<out>`` (``HARVEST_FORMAT``)::
 
-    harvest.json           format, the command's settings, the proposer and its options, the env
-                           seeds, per_episode, the number of proposals and of each label per h,
-                           and the w/o-PR run's aggregate
+    harvest.json           format, the command's settings, the proposer and its options, its bf16
+                           choice (``precision``, as in eval_info.json), the env seeds,
+                           per_episode, the number of proposals and of each label per h, and the
+                           w/o-PR run's aggregate
     full/eval_info.json    the w/o-PR evaluation the proposals came from (the "Full" protocol)
     proposal_s<seed>_t<step>.npz
                            one proposal (:func:`pact_rl.collectors.diagnostics.save_proposal`);
@@ -88,6 +89,10 @@ class HarvestingProposer(TensorDictModuleBase):
     def history_spec(self):  # the evaluation adds the policy's history buffer to every worker
         return getattr(self.proposer, "history_spec", None)
 
+    @property
+    def precision(self):  # the wrapped proposer's bf16 choice (eval_info.json's "precision")
+        return getattr(self.proposer, "precision", None)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from pact_rl.collectors.planner import _instructions
 
@@ -154,7 +159,7 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
         out: the output folder (see the module docstring for its layout); existing proposal files
             there are refused, so nothing earlier is overwritten.
         proposer, proposer_options: as :func:`pact_rl.collectors.evaluate` (e.g. ``"policy"`` with
-            ``{"checkpoint": "tiny-transfer-cube", "bf16": True}``).
+            ``{"checkpoint": "tiny-transfer-cube"}``; the policy's ``bf16`` defaults to ``"auto"``).
         labeller: the prefix labeller (default a fresh ``ReplayReviewer()``).
         command: the command line, recorded in ``harvest.json``.
 
@@ -234,6 +239,7 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
     record = {"format": HARVEST_FORMAT, "command": command, "task": task, "env": env_config,
               "proposer": proposer if isinstance(proposer, str) else type(proposer).__name__,
               "proposer_options": json.loads(json.dumps(proposer_options, default=str)),
+              "precision": info.get("precision"),
               "seeds": info["seeds"], "per_episode": per_episode, "staged": wrapper.staged,
               "invalid": wrapper.invalid, "proposals": written, "labels": counts,
               "full": {"eval_info": "full/eval_info.json", "aggregate": info["aggregate"]},
@@ -296,7 +302,8 @@ def add_harvest_parser(sub):
     p.add_argument("--proposer", default="policy", choices=sorted(PROPOSERS))
     p.add_argument("--proposer-option", type=_option, action="append", metavar="KEY=VALUE",
                    help="proposer factory argument (JSON value), repeatable; policy: checkpoint=PATH or a "
-                        "shipped name, bf16=true")
+                        "shipped name; bf16=auto (default: bf16 only where the CPU computes it natively), "
+                        "true or false")
     run_args(p, max_steps=400)
     p.add_argument("--per-episode", type=int, default=1,
                    help="random decisions kept per episode (the paper: 1); 0 keeps every decision")
@@ -316,6 +323,8 @@ def cmd_harvest(args) -> int:
     except (ValueError, TypeError, FileExistsError) as e:
         raise SystemExit(f"pact-rl harvest-proposals: error: {e}") from None
     a = rec["full"]["aggregate"]
+    if rec.get("precision") is not None:
+        print(f"precision: {rec['precision']['reason']}")
     print(f"w/o PR: success {a['successes']}/{a['episodes']}; staged {rec['staged']} decisions "
           f"({rec['invalid']} invalid); kept {rec['proposals']} proposals in {args.out}")
     for h, c in rec["labels"].items():

@@ -55,6 +55,7 @@ from pact_rl.data.normalizers import Normalizer
 from pact_rl.modules.codec import CodecDecoder, TiTokVAE, codec_fingerprint, load_codec
 from pact_rl.modules.flow import JointFlowSampler, load_flow
 from pact_rl.modules.history import HistoryEncoder, load_history_encoder
+from pact_rl.precision import Bf16Choice, resolve_bf16
 
 __all__ = ["PactWAMPolicy", "StridedCatFrames", "history_transform", "save_policy", "load_policy",
            "policy_proposer", "POLICY_FORMAT", "check_stride"]
@@ -156,7 +157,11 @@ class PactWAMPolicy(TensorDictSequential):
             the encoder's.
         codec: the codec whose latents the flow forecasts; decodes the previews (joint variant).
             ``None`` (or a non-joint variant) writes no previews.
-        bf16: run the networks under CPU/CUDA bf16 autocast (outputs stay float32).
+        bf16: run the networks under CPU/CUDA bf16 autocast (outputs stay float32): ``True`` /
+            ``False`` force it, ``"auto"`` (or ``None``) turns it on where the device computes bf16
+            natively (``pact_rl.precision.resolve_bf16``, on the device the modules are on now); a
+            resolved ``Bf16Choice`` is kept as it is. ``policy.precision`` holds the choice and
+            why, ``policy.bf16`` the bool.
         metadata: free-form provenance kept on the policy (e.g. the checkpoint's ``policy.json``).
 
     The forward runs without gradients: the actor is for execution; training uses the modules
@@ -164,7 +169,8 @@ class PactWAMPolicy(TensorDictSequential):
     """
 
     def __init__(self, history_encoder: HistoryEncoder, sampler: JointFlowSampler,
-                 codec: TiTokVAE | None = None, *, bf16: bool = False, metadata: dict | None = None):
+                 codec: TiTokVAE | None = None, *, bf16: bool | str | None | Bf16Choice = False,
+                 metadata: dict | None = None):
         if not isinstance(history_encoder, HistoryEncoder):
             raise TypeError(f"history_encoder: expected a HistoryEncoder, got {type(history_encoder).__name__}")
         if not isinstance(sampler, JointFlowSampler):
@@ -189,9 +195,19 @@ class PactWAMPolicy(TensorDictSequential):
                                         out_prefix=("forecast", "image")))
         super().__init__(*modules)
         self.cameras = cams
-        self.bf16 = bool(bf16)
+        self.bf16 = bf16
         self.metadata = dict(metadata or {})
         self.decodes_previews = joint and codec is not None
+
+    @property
+    def bf16(self) -> bool:
+        """Whether the forward runs under bf16 autocast (``self.precision.enabled``)."""
+        return self.precision.enabled
+
+    @bf16.setter
+    def bf16(self, value) -> None:  # resolved on the device the modules are on now
+        device = next(self.parameters(), torch.empty(0)).device
+        self.precision = resolve_bf16(value, device)
 
     @property
     def history_encoder(self) -> HistoryEncoder:
@@ -274,13 +290,14 @@ def save_policy(path: str | os.PathLike, *, history_encoder: HistoryEncoder, flo
     return final
 
 
-def load_policy(path: str | os.PathLike, *, steps: int = 10, bf16: bool = False,
+def load_policy(path: str | os.PathLike, *, steps: int = 10, bf16: bool | str | None | Bf16Choice = False,
                 generator: torch.Generator | None = None, map_location: str | torch.device = "cpu",
                 reuse_context_kv: bool = True) -> PactWAMPolicy:
     """A :class:`PactWAMPolicy` from a checkpoint directory written by ``recipes/train_wam.py``.
 
     Checks that the codec in the checkpoint is the one the flow was trained on (its fingerprint in
-    ``policy.json``)."""
+    ``policy.json``). ``bf16``: ``False`` (fp32, the default), ``True``, or ``"auto"`` (bf16 where
+    ``map_location`` computes it natively, ``pact_rl.precision.resolve_bf16``)."""
     root = Path(path)
     meta_path = root / "policy.json"
     if not meta_path.is_file():
@@ -300,10 +317,12 @@ def load_policy(path: str | os.PathLike, *, steps: int = 10, bf16: bool = False,
 
 
 def assemble_policy(meta: dict, encoder: HistoryEncoder, flow, codec: TiTokVAE | None, normalizers: Path, *,
-                    steps: int = 10, bf16: bool = False, generator: torch.Generator | None = None,
-                    map_location: str | torch.device = "cpu", reuse_context_kv: bool = True) -> PactWAMPolicy:
+                    steps: int = 10, bf16: bool | str | None | Bf16Choice = False,
+                    generator: torch.Generator | None = None, map_location: str | torch.device = "cpu",
+                    reuse_context_kv: bool = True) -> PactWAMPolicy:
     """The sampler and policy over loaded modules and the ``normalizers/`` directory of a checkpoint
     (shared by :func:`load_policy` and ``pact_rl.pretrained.load``)."""
+    precision = resolve_bf16(bf16, map_location)  # for the device the policy will run on
     cams = tuple(meta["cameras"])
     action_norm = Normalizer.load(normalizers / "action.json")
     latent_norms = {c: Normalizer.load(normalizers / f"latents.{c}.json") for c in cams}
@@ -311,14 +330,18 @@ def assemble_policy(meta: dict, encoder: HistoryEncoder, flow, codec: TiTokVAE |
     sampler = JointFlowSampler(flow, cameras=cams if flow.config.has_visual else None, action_normalizer=action_norm,
                                latent_normalizer=latent_norms if flow.config.variant == "joint" else None,
                                steps=steps, reuse_context_kv=reuse_context_kv, generator=generator)
-    policy = PactWAMPolicy(encoder, sampler, codec, bf16=bf16, metadata=meta)
+    policy = PactWAMPolicy(encoder, sampler, codec, bf16=precision, metadata=meta)
     return policy.to(map_location).eval()
 
 
 def policy_proposer(task: str, *, checkpoint: str, cameras=("top",), image_size: int = 96, action_mode: str = "joint",
-                    seed: int = 0, steps: int = 10, bf16: bool = False, **_env_config) -> PactWAMPolicy:
+                    seed: int = 0, steps: int = 10, bf16: bool | str | None = "auto", **_env_config) -> PactWAMPolicy:
     """Proposer factory of a trained policy for ``pact_rl.collectors.evaluate`` (registered there as
     ``"policy"``; options ``checkpoint``, ``steps``, ``bf16``).
+
+    ``bf16``: ``"auto"`` (the default: bf16 autocast only where the CPU or GPU computes it
+    natively), ``"true"`` / ``"false"`` (or JSON ``true`` / ``false``) force it; the choice and why
+    are ``policy.precision`` (``eval_info.json``'s ``"precision"``).
 
     ``checkpoint`` is a checkpoint directory written by ``recipes/train_wam.py``, a shipped folder, or
     the name of a shipped checkpoint (``pact_rl.pretrained.list()``); an existing path wins over a name.
@@ -326,10 +349,11 @@ def policy_proposer(task: str, *, checkpoint: str, cameras=("top",), image_size:
     checks that the evaluated cameras, image size and action mode fit the checkpoint."""
     from pact_rl import pretrained
 
+    precision = resolve_bf16(bf16, "cpu", field="proposer option bf16")  # a bad value fails before loading
     gen = torch.Generator().manual_seed(int(seed))
     root = pretrained.resolve(checkpoint)
     load = pretrained.load if pretrained.is_shipped(root) else load_policy
-    policy = load(root, steps=steps, bf16=bf16, generator=gen)
+    policy = load(root, steps=steps, bf16=precision, generator=gen)
     missing = [c for c in policy.cameras if c not in tuple(cameras)]
     if missing:
         raise ValueError(f"cameras: the policy at {checkpoint} reads cameras {list(policy.cameras)}; the "

@@ -151,7 +151,7 @@ class FlowConfig:
         # num_views is a field: tiny(num_views=3) runs the paper's camera rig at that price.
         # latent_group=4 (the paper: 1): four consecutive codec latents per visual position, so a
         # transition block is 1 + 8 positions and L = 144 instead of 528. Measured (flow training
-        # step alone, batch 32, bf16, 2 threads, codec run paused): 0.80 s at G=4 vs 3.7 s at G=2
+        # step alone, batch 32, bf16, 2 threads, an Intel CPU with AMX, codec run paused): 0.80 s at G=4 vs 3.7 s at G=2
         # vs 5.1-7.9 s at G=1 -- attention is quadratic in L; the K=32 latents and previews stay.
         return cls(**{**dict(variant="joint", horizon=16, num_views=1, latent_tokens=32, latent_dim=16,
                              latent_group=4, action_dim=14, context_dim=128, width=256, depth=4, heads=4, mlp_ratio=4.0,

@@ -129,8 +129,9 @@ class CompressionBranches(nn.Module):
             raise ValueError(f"r: expected one of {RESOLUTIONS}, got {r!r}")
         if x.ndim != 4 or tuple(x.shape[2:]) != (BRANCH_GRID, BRANCH_GRID):
             raise ValueError(f"x: expected [n, C, {BRANCH_GRID}, {BRANCH_GRID}], got {list(x.shape)}")
-        # float32 on purpose: on CPU the bf16 convolution backward took 2 s per branch for a batch of
-        # 32 windows where float32 takes ~0.2 s (recipes/benchmark_train.py --profile); autocast would
+        # float32 on purpose: on CPU (an Intel CPU with AMX) the bf16 convolution backward took 2 s per
+        # branch for a batch of 32 windows where float32 takes ~0.2 s (recipes/benchmark_train.py
+        # --profile; without AMX/AVX512_BF16 bf16 is slower still); autocast would
         # cast the convs to bf16, so it is switched off here and the weights' dtype is used.
         with torch.autocast(device_type=x.device.type, enabled=False):
             return self.branches[f"q{r}"](x.to(self.branches["q16"].weight.dtype))

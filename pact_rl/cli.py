@@ -76,7 +76,7 @@ def cmd_demo(args) -> int:
     flags default to ``None`` in the parser, so a flag of the other mode is an error, not ignored."""
     expert_flags = {"variant": "clean", "action_mode": "joint", "cameras": None, "image_size": 96}
     model_flags = {"episodes": 2, "protocols": ["pr", "full"], "checkpoint": "tiny-transfer-cube",
-                   "reviewer_checkpoint": None, "workers": None, "max_steps": 400}
+                   "reviewer_checkpoint": None, "workers": None, "max_steps": 400, "bf16": "auto"}
     own, other = (expert_flags, model_flags) if args.expert else (model_flags, expert_flags)
     given = [k for k in other if getattr(args, k) is not None]
     if given:
@@ -95,7 +95,8 @@ def cmd_demo(args) -> int:
         try:
             run_demo(task=args.task, seed=args.seed, episodes=args.episodes, protocols=args.protocols,
                      checkpoint=args.checkpoint, reviewer_checkpoint=args.reviewer_checkpoint,
-                     workers=args.workers, max_steps=args.max_steps, out=args.out, progress=not args.quiet)
+                     workers=args.workers, max_steps=args.max_steps, out=args.out, bf16=args.bf16,
+                     progress=not args.quiet)
         except (ValueError, TypeError, FileNotFoundError) as e:
             raise SystemExit(f"pact-rl demo: error: {e}") from None
         return 0
@@ -248,6 +249,8 @@ def cmd_evaluate(args) -> int:
     print(f"task={args.task} protocol={args.protocol} episodes={a['episodes']} seeds={info['seeds'][0]}.."
           f"{info['seeds'][-1]}")
     print(f"reviewer: {reviewer_label(info['reviewer'])}")
+    if info.get("precision") is not None:
+        print(f"precision: {info['precision']['reason']}")
     print(f"success {a['successes']}/{a['episodes']} = {a['success_rate']:.1%}  95% Wilson [{lo:.1%}, {hi:.1%}]")
     mah = a["mean_approved_horizon"]
     ppd = a["proposals_per_decision"]
@@ -525,6 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "instead (a rerun .rrd and a PNG contact sheet).")
     from pact_rl.collectors.planner import PROTOCOLS as _PROTOCOLS
     from pact_rl.envs import ACTION_MODES, CAMERAS, TASKS, VARIANTS
+    from pact_rl.precision import add_bf16_argument
 
     p.add_argument("--expert", action="store_true", help="run the task's scripted expert instead of the model")
     p.add_argument("--task", default="transfer_cube", choices=TASKS)
@@ -540,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--workers", type=int, default=None, help="env workers (default min(episodes, 2))")
     g.add_argument("--max-steps", type=int, default=None, help="episode step limit (default 400)")
     g.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_bf16_argument(g, default=None, help="the policy's bf16 autocast: auto (default: bf16 only where the CPU "
+                                            "computes it natively, AMX or AVX512_BF16), true, false")
     g = p.add_argument_group("the scripted-expert demo (--expert)")
     g.add_argument("--variant", default=None, choices=VARIANTS, help="default clean")
     g.add_argument("--action-mode", default=None, choices=ACTION_MODES, help="default joint")
@@ -578,7 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a registered proposer (pact_rl.collectors.proposers.register_proposer)")
     p.add_argument("--proposer-option", type=_option, action="append", metavar="KEY=VALUE",
                    help="extra proposer factory argument (JSON value), repeatable; policy: "
-                        "checkpoint=PATH or a shipped name (pact-rl pretrained list)")
+                        "checkpoint=PATH or a shipped name (pact-rl pretrained list), bf16=auto|true|false "
+                        "(default auto: bf16 only where the CPU computes it natively)")
     p.add_argument("--noise", type=float, default=0.02, help="scripted: Gaussian noise std")
     p.add_argument("--bad-prob", type=float, default=0.0, help="scripted: bad-proposal probability")
     p.add_argument("--bad-scale", type=float, default=0.3, help="scripted: bad-proposal offset std")

@@ -343,15 +343,19 @@ def default_reviewer(checkpoint: str) -> str:
 def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
              protocols=DEFAULT_PROTOCOLS, checkpoint: str = DEFAULT_POLICY, reviewer_checkpoint: str | None = None,
              workers: int | None = None, max_steps: int = 400, out: str | Path = "runs/demo",
-             cameras=("top",), image_size: int = 96, progress: bool = True, echo=print) -> dict:
+             cameras=("top",), image_size: int = 96, bf16="auto", progress: bool = True, echo=print) -> dict:
     """Run the demo (module docstring); returns ``{"infos": {protocol: eval_info}, "sheet",
-    "plot", "wall_s"}``. ``checkpoint``: a shipped policy name or a checkpoint folder (bf16
-    autocast, as the shipped evaluations); ``reviewer_checkpoint``: a reviewer folder or a shipped
-    policy name (default: the reviewer shipped with ``checkpoint``); ``workers``: env workers per
-    protocol (default ``min(episodes, 2)``); ``echo``: where the table and paths go (``None``: nowhere)."""
+    "plot", "wall_s", "precision"}``. ``checkpoint``: a shipped policy name or a checkpoint folder;
+    ``bf16``: ``"auto"`` (bf16 autocast only where the CPU computes it natively,
+    ``pact_rl.precision.resolve_bf16``), ``"true"`` or ``"false"``; ``reviewer_checkpoint``: a
+    reviewer folder or a shipped policy name (default: the reviewer shipped with ``checkpoint``);
+    ``workers``: env workers per protocol (default ``min(episodes, 2)``); ``echo``: where the
+    precision, the table and paths go (``None``: nowhere)."""
     from pact_rl.collectors.evaluate import EvalConfig, evaluate
+    from pact_rl.precision import resolve_bf16
 
     echo = echo or (lambda *a, **k: None)
+    precision = resolve_bf16(bf16, "cpu")  # once, for every protocol; a bad value fails here
     protocols = tuple(protocols)
     if not protocols:
         raise ValueError("protocols: expected at least one of pr, full, fixed12, fixed6")
@@ -360,13 +364,14 @@ def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
     if "pr" in protocols and reviewer_checkpoint is None:
         reviewer_checkpoint = default_reviewer(checkpoint)
     workers = workers if workers is not None else min(episodes, 2)
+    echo(f"precision: {precision.reason}")
     out = Path(out)
     t0 = time.perf_counter()
     infos = {}
     for protocol in protocols:
         pr = protocol == "pr"
         cfg = EvalConfig(task=task, protocol=protocol, proposer="policy",
-                         proposer_options={"checkpoint": str(checkpoint), "bf16": True},
+                         proposer_options={"checkpoint": str(checkpoint), "bf16": precision.requested},
                          reviewer="learned" if pr else None,
                          reviewer_options={"checkpoint": str(reviewer_checkpoint)} if pr else {},
                          episodes=episodes, seed=seed, workers=workers, out=str(out / protocol), record=True,
@@ -383,7 +388,7 @@ def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
     wall = time.perf_counter() - t0
     seeds = info["seeds"]
     echo(f"{task}: {episodes} episode{'s' if episodes != 1 else ''} per protocol on seeds {seeds[0]}..{seeds[-1]}, "
-         f"policy {checkpoint} (bf16)" + (f", reviewer {reviewer_checkpoint}" if "pr" in infos else ""))
+         f"policy {checkpoint} ({precision.dtype})" + (f", reviewer {reviewer_checkpoint}" if "pr" in infos else ""))
     echo(demo_table(infos))
     for protocol in infos:
         echo(f"{protocol}: {out / protocol / 'eval_info.json'}   recordings: {out / protocol / 'recordings'}/")
@@ -392,4 +397,4 @@ def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
     first = out / sheet_protocol / info["episodes"][0]["recording"]
     echo(f"view a recording:    rerun {first}")
     echo(f"wall time {wall:.0f} s")
-    return {"infos": infos, "sheet": sheet, "plot": plot, "wall_s": wall}
+    return {"infos": infos, "sheet": sheet, "plot": plot, "wall_s": wall, "precision": precision.as_dict()}

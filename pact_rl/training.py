@@ -1,5 +1,6 @@
 """Pieces every training recipe shares: typed configs from JSON + ``--set`` overrides, the warm-up +
-cosine schedule, bf16 autocast with the CPU attention-kernel choice, and step checkpoint folders.
+cosine schedule, the bf16 choice (``train.bf16``: auto/true/false, :mod:`pact_rl.precision`) and
+bf16 autocast with the CPU attention-kernel choice, and step checkpoint folders.
 
 The recipes (``recipes/train_codec.py``, ``recipes/train_wam.py``) keep their own config
 dataclasses and ``main``; this module holds only what would otherwise be copied between them.
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["config_from_dict", "apply_override", "warmup_cosine", "autocast", "checkpoint_dir",
+__all__ = ["config_from_dict", "apply_override", "warmup_cosine", "autocast", "resolve_precision", "checkpoint_dir",
            "latest_checkpoint", "commit_checkpoint", "RECORD_BASE", "portable_path", "recorded_path",
            "portable_command", "portable_record", "machine_record"]
 
@@ -73,11 +74,15 @@ def portable_record(value):
 
 
 def machine_record() -> dict:
-    """What a timing in a record ran on: cores, torch and its threads, the CPU, Python."""
+    """What a timing in a record ran on: cores, torch and its threads, the CPU (its model and ATen's
+    CPU capability: bf16 is fast only on some CPUs, :mod:`pact_rl.precision`), Python."""
     import platform
+
+    from pact_rl.precision import cpu_model
 
     return {"cpu_count": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads(),
             "machine": platform.machine(), "processor": platform.processor() or None,
+            "cpu_model": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "python": platform.python_version(), "host": platform.node()}
 
 
@@ -143,11 +148,16 @@ def warmup_cosine(warmup_steps: int, max_steps: int, min_lr_ratio: float):
 
 
 # ---------------------------------------------------------------------------------------- autocast
-def autocast(device: str, enabled: bool, sdpa_backend: str = "auto"):
+def autocast(device: str, enabled, sdpa_backend: str = "auto"):
     """bf16 autocast (when ``enabled``) plus the attention-kernel choice.
 
+    ``enabled``: a bool, a resolved ``pact_rl.precision.Bf16Choice``, or a setting
+    (``"auto"``/``"true"``/``"false"``) resolved here with :func:`pact_rl.precision.resolve_bf16`;
+    the recipes resolve theirs once at start (:func:`resolve_precision`) and pass the bool.
+
     ``sdpa_backend``: ``"auto"`` = PyTorch's math kernel for steps that record gradients under bf16
-    on CPU (the CPU flash-attention backward in bf16 measured several times slower than fp32's),
+    on CPU (the CPU flash-attention backward in bf16 measured several times slower than fp32's, on an
+    Intel CPU with AMX),
     PyTorch's default otherwise (incl. inference, where bf16 flash attention is the fastest);
     ``"default"``; ``"math"``."""
     from torch.nn.attention import SDPBackend, sdpa_kernel
@@ -155,6 +165,10 @@ def autocast(device: str, enabled: bool, sdpa_backend: str = "auto"):
     if sdpa_backend not in ("auto", "default", "math"):
         raise ValueError(f"sdpa_backend: expected auto, default or math, got {sdpa_backend!r}")
     kind = torch.device(device).type
+    if not isinstance(enabled, bool):
+        from pact_rl.precision import resolve_bf16
+
+        enabled = resolve_bf16(enabled, device).enabled
     use_math = sdpa_backend == "math" or (sdpa_backend == "auto" and enabled and kind == "cpu"
                                           and torch.is_grad_enabled())
     stack = contextlib.ExitStack()
@@ -162,6 +176,18 @@ def autocast(device: str, enabled: bool, sdpa_backend: str = "auto"):
         stack.enter_context(sdpa_kernel(SDPBackend.MATH))
     stack.enter_context(torch.autocast(device_type=kind, dtype=torch.bfloat16, enabled=enabled))
     return stack
+
+
+def resolve_precision(cfg, *, field: str = "train.bf16"):
+    """``(cfg, choice)`` for a recipe config with a ``train`` section (``train.bf16``,
+    ``train.device``): the :class:`pact_rl.precision.Bf16Choice` of ``train.bf16`` on
+    ``train.device``, resolved once, and ``cfg`` with ``train.bf16`` replaced by the resolved bool
+    (what the run executes and its records show; ``choice.as_dict()`` keeps what was requested and
+    why, run.json's ``"precision"``)."""
+    from pact_rl.precision import resolve_bf16
+
+    choice = resolve_bf16(cfg.train.bf16, cfg.train.device, field=field)
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, bf16=choice.enabled)), choice
 
 
 # ------------------------------------------------------------------------------------ checkpoints

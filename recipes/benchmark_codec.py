@@ -22,6 +22,8 @@ import time
 
 import torch
 
+from pact_rl.precision import cpu_summary
+
 
 def sdpa_context(backend: str, bf16: bool, device: str):
     """The attention kernel, as ``train_codec``'s ``train.sdpa_backend``: "auto" = math for training
@@ -148,6 +150,7 @@ def main(argv=None) -> dict:
     results = {"preset": args.preset, "sdpa": args.sdpa, "latent_tokens": args.latent_tokens,
                "image_size": model.config.image_size, "params": n_params,
                "threads": torch.get_num_threads(), "device": args.device, "rows": []}
+    print(cpu_summary())  # bf16 beats fp32 only on a CPU with AMX / AVX512_BF16
     print(f"{'batch':>5} {'op':>6} {'fp32 img/s':>11} {'bf16 img/s':>11} {'bf16/fp32':>9}")
     for batch in args.batch_sizes:
         fp32 = bench(model, batch, False, args)

@@ -1,11 +1,23 @@
-"""Benchmark the PACT-WAM actor: per-proposal latency and peak memory per history allocation, the
-sampler with and without context K/V reuse, fp32 vs bf16, and the flow transformer's share of
-this machine's bf16 matmul peak.
+"""Benchmark the PACT-WAM actor: the shipped policy's proposal latency in fp32 and bf16 side by side
+(with the CPU, its capability and what ``bf16="auto"`` picks), per-proposal latency and peak memory
+per history allocation, the sampler with and without context K/V reuse, fp32 vs bf16, and the flow
+transformer's share of this machine's bf16 matmul peak.
+
+*Precision* (``--only precision`` runs this part alone): the shipped policy (``--checkpoint``,
+default ``tiny-transfer-cube``) loaded twice, fp32 and bf16 autocast, proposing from the same real
+env observation (its history transform, batch 1); ``--repeats`` proposals of each, interleaved,
+after one warm-up each. Printed: the CPU model (``/proc/cpuinfo``), ATen's CPU capability
+(``torch.backends.cpu.get_cpu_capability()``), torch threads, p50 / p90 latency of each precision,
+the ratio bf16 / fp32 and what ``auto`` picks here (``pact_rl.precision.resolve_bf16``). bf16 pays
+only where the CPU computes it natively (AMX or AVX512_BF16): on an AVX2-only AMD EPYC a proposal
+took 1.85 s in bf16 vs 0.37 s in fp32.
 
 One proposal = observation history in -> physical action chunk and decoded previews out
 (``PactWAMPolicy`` forward: history encoder, 10 Euler steps, codec decode of 16 previews per view).
-Every configuration runs in its own fresh process, so its peak memory (CUDA: peak allocated;
-CPU: peak resident set, and the increase over the process after the model is built) is its own.
+
+*Allocations* (``--only allocations`` runs this part alone): every configuration runs in its own
+fresh process, so its peak memory (CUDA: peak allocated; CPU: peak resident set, and the increase
+over the process after the model is built) is its own.
 Weights are random (latency and memory do not depend on their values); the model is the
 ``tiny`` preset unless ``--preset paper`` (GPU: DINOv3/Qwen3-VL shapes need their local dirs).
 
@@ -13,7 +25,8 @@ Printed: one line per configuration, then the ratios the paper reports (allocati
 the paper measured 1.1 s vs 1.4 s and 23.4 vs 38.3 GB for 8:6:2 vs 0:0:16 on its GPU), K/V reuse
 speed-up, bf16 speed-up, and achieved/peak bf16 FLOP/s of the flow transformer's velocity call.
 
-    MUJOCO_GL=egl python recipes/benchmark_policy.py [--cameras top] [--repeats 5] [--json out.json]
+    MUJOCO_GL=egl python recipes/benchmark_policy.py [--only all|precision|allocations] [--cameras top]
+        [--repeats 5] [--checkpoint tiny-transfer-cube] [--steps 10] [--json out.json]
 """
 
 from __future__ import annotations
@@ -99,6 +112,72 @@ def run_config(allocation, cameras, bf16, reuse_kv, repeats, device, queue):
     queue.put(res)
 
 
+def precision_latency(checkpoint: str = "tiny-transfer-cube", *, repeats: int = 5, steps: int = 10,
+                      task: str = "transfer_cube", seed: int = 0) -> dict:
+    """Proposal latency of ``checkpoint`` (a shipped name or a ``recipes/train_wam.py`` policy folder)
+    in fp32 and under bf16 autocast, on one real observation (module docstring).
+
+    Args:
+        checkpoint: the policy.
+        repeats: timed proposals per precision (interleaved fp32, bf16, fp32, ...).
+        steps: Euler steps of the sampler (the shipped evaluations: 10).
+        task, seed: the env whose reset observation the policy proposes from.
+
+    Returns:
+        ``{"checkpoint", "steps", "repeats", "cpu_model", "cpu_capability", "threads", "auto",
+        "fp32": {"n", "mean", "p50", "p90", "p99", "min"}, "bf16": {...}, "bf16_over_fp32_p50"}``.
+    """
+    import torch
+    from torchrl.envs import TransformedEnv
+
+    from pact_rl import pretrained
+    from pact_rl.collectors.evaluate import percentiles
+    from pact_rl.envs import make_env
+    from pact_rl.modules.actor import load_policy
+    from pact_rl.precision import cpu_model, resolve_bf16
+
+    root = pretrained.resolve(checkpoint)
+    load = pretrained.load if pretrained.is_shipped(root) else load_policy
+    policies = {name: load(root, steps=steps, bf16=name == "bf16", generator=torch.Generator().manual_seed(0))
+                for name in ("fp32", "bf16")}
+    ref = policies["fp32"]
+    env = TransformedEnv(make_env(task, cameras=ref.cameras, image_size=ref.history_encoder.config.image_size,
+                                  action_mode={14: "joint", 16: "ee"}[ref.action_dim], seed=seed),
+                         ref.history_transform())
+    try:
+        td = env.reset().unsqueeze(0)
+    finally:
+        env.close()
+    times = {name: [] for name in policies}
+    for name, policy in policies.items():  # warm-up
+        policy(td.clone())
+    for _ in range(repeats):
+        for name, policy in policies.items():
+            x = td.clone()
+            t = time.perf_counter()
+            policy(x)
+            times[name].append(time.perf_counter() - t)
+    out = {"checkpoint": str(checkpoint), "steps": steps, "repeats": repeats, "cpu_model": cpu_model(),
+           "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
+           "auto": resolve_bf16("auto").as_dict()}
+    for name, ts in times.items():
+        out[name] = {**percentiles(ts), "min": min(ts)}
+    out["bf16_over_fp32_p50"] = out["bf16"]["p50"] / out["fp32"]["p50"]
+    return out
+
+
+def print_precision(r: dict) -> None:
+    print(f"CPU: {r['cpu_model']}, torch capability {r['cpu_capability']}, {r['threads']} threads")
+    print(f"policy {r['checkpoint']}, batch 1, {r['steps']} Euler steps, {r['repeats']} proposals per precision "
+          f"(interleaved, after one warm-up each):")
+    print(f"  {'precision':<9} {'p50 (s)':>8} {'p90 (s)':>8} {'min (s)':>8}")
+    for name in ("fp32", "bf16"):
+        print(f"  {name:<9} {r[name]['p50']:>8.3f} {r[name]['p90']:>8.3f} {r[name]['min']:>8.3f}")
+    auto = r["auto"]
+    print(f"  ratio bf16 / fp32 (p50): {r['bf16_over_fp32_p50']:.2f}x; auto picks {'bf16' if auto['bf16'] else 'fp32'} "
+          f"({auto['reason']})", flush=True)
+
+
 def flow_fraction_of_peak(cameras, device: str, batch: int, repeats: int) -> dict:
     """Achieved bf16 FLOP/s of one flow-transformer velocity call vs a large bf16 matmul's."""
     import torch
@@ -136,20 +215,48 @@ def flow_fraction_of_peak(cameras, device: str, batch: int, repeats: int) -> dic
         n = 2048
         x = torch.randn(n, n, device=device, dtype=torch.bfloat16)
         t_mm = timed(lambda: x @ x)
+    x32 = torch.randn(n, n, device=device)  # the fp32 matmul beside it: bf16 wins only on AMX/AVX512_BF16
+    t_mm32 = timed(lambda: x32 @ x32)
     achieved, peak = flops / t_flow, 2 * n ** 3 / t_mm
     return {"batch": batch, "flow_gflop": flops / 1e9, "flow_s": t_flow, "achieved_tflops": achieved / 1e12,
-            "matmul_peak_tflops": peak / 1e12, "fraction_of_peak": achieved / peak}
+            "matmul_peak_tflops": peak / 1e12, "matmul_fp32_tflops": 2 * n ** 3 / t_mm32 / 1e12,
+            "fraction_of_peak": achieved / peak}
 
 
 def main(argv=None) -> dict:
     import torch
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--only", choices=("all", "precision", "allocations"), default="all",
+                   help="precision: the shipped policy in fp32 vs bf16 only; allocations: the random-weight "
+                        "sweep and the flow's share of the matmul peak only")
+    p.add_argument("--checkpoint", default="tiny-transfer-cube", help="precision: the policy (shipped name or folder)")
+    p.add_argument("--steps", type=int, default=10, help="precision: Euler steps of the sampler")
     p.add_argument("--cameras", nargs="+", default=["top"])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--json", help="write the results here")
     a = p.parse_args(argv)
+    result = {"device": a.device, "threads": torch.get_num_threads()}
+    if a.only in ("all", "precision"):
+        if a.device != "cpu":
+            raise SystemExit("benchmark_policy: --only precision measures the CPU (the shipped policy on "
+                             f"--device cpu), got --device {a.device}")
+        result["precision"] = precision_latency(a.checkpoint, repeats=a.repeats, steps=a.steps)
+        print_precision(result["precision"])
+    if a.only in ("all", "allocations"):
+        result.update(allocation_sweep(a))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(result, f, indent=2)
+    return result
+
+
+def allocation_sweep(a) -> dict:
+    """The random-weight tiny policy per allocation, K/V reuse and bf16, each in a fresh process, and
+    the flow transformer's achieved FLOP/s against the matmul peaks."""
+    import torch
+
     cams = tuple(a.cameras)
     ctx = mp.get_context("spawn")
     configs = [(al, False, True) for al in ALLOCATIONS] + [("8:6:2", True, True), ("8:6:2", False, False),
@@ -181,19 +288,15 @@ def main(argv=None) -> dict:
           "bf16": row("8:6:2", True, False)["latency_s"] / row("8:6:2", True)["latency_s"]}
     print(f"K/V reuse speed-up (8:6:2, proposal latency without / with): fp32 {kv['fp32']:.2f}x, bf16 {kv['bf16']:.2f}x")
     bf = row("8:6:2")["latency_s"] / row("8:6:2", True)["latency_s"]
-    print(f"bf16 speed-up (8:6:2, fp32 / bf16 latency): {bf:.2f}x")
+    print(f"bf16 speed-up (8:6:2, fp32 / bf16 latency): {bf:.2f}x (CPU capability "
+          f"{torch.backends.cpu.get_cpu_capability()})")
     peak = {b: flow_fraction_of_peak(cams, a.device, b, a.repeats) for b in (1, 32)}
     for b, r in peak.items():
         print(f"flow transformer velocity call, batch {b}: {r['flow_gflop']:.1f} GFLOP in {r['flow_s'] * 1e3:.1f} ms = "
-              f"{r['achieved_tflops']:.3f} TFLOP/s bf16; matmul peak {r['matmul_peak_tflops']:.3f} TFLOP/s; "
-              f"fraction {r['fraction_of_peak']:.3f}")
-    result = {"device": a.device, "cameras": list(cams), "threads": torch.get_num_threads(), "rows": rows,
-              "ratios_vs_0:0:16": ratios, "kv_reuse_speedup": kv, "bf16_speedup": bf,
-              "flow_fraction_of_bf16_peak": peak}
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(result, f, indent=2)
-    return result
+              f"{r['achieved_tflops']:.3f} TFLOP/s bf16; matmul peak {r['matmul_peak_tflops']:.3f} TFLOP/s bf16, "
+              f"{r['matmul_fp32_tflops']:.3f} fp32; fraction {r['fraction_of_peak']:.3f}")
+    return {"cameras": list(cams), "rows": rows, "ratios_vs_0:0:16": ratios, "kv_reuse_speedup": kv,
+            "bf16_speedup": bf, "flow_fraction_of_bf16_peak": peak}
 
 
 if __name__ == "__main__":

@@ -35,6 +35,8 @@ from pathlib import Path
 
 import torch
 
+from pact_rl.precision import cpu_summary
+
 HERE = Path(__file__).resolve().parent
 VARIANTS = ("joint", "visual_auxiliary", "action_only")
 INSTRUCTION = "pick up the red cube with the right arm and hand it over to the left arm"
@@ -205,6 +207,7 @@ def run(args) -> dict:
 
         codec = load_codec(args.codec).requires_grad_(False).eval()
     peak = matmul_tflops()
+    print(cpu_summary())  # bf16 beats fp32 only on a CPU with AMX / AVX512_BF16
     print(f"bf16 matmul 2048^3: {peak:.3f} TFLOP/s ({torch.get_num_threads()} threads)")
     rows = []
     configs = [(v, p, False) for v in args.variants for p in args.precisions]

@@ -40,7 +40,7 @@ other, the first closed before the second exists (issue 16), and each trace coun
 Writes ``<out>/diagnose_policy.json``::
 
     {"format", "checkpoint", "config", "policy": {cameras, image_size, horizon, action_stride},
-     "seed", "episode_seed", "joint_groups",
+     "precision": {"bf16", "requested", "reason", "device"}, "seed", "episode_seed", "joint_groups",
      "teacher_forced": {"every", "decisions", "expert_steps", "expert_success",
                         "overall": {"policy": {group: mae}, "copy": {...}},
                         "by_stage": {stage: {"n", "policy", "copy"}}, "by_phase": {phase: {...}},
@@ -83,6 +83,7 @@ import torch
 from pact_rl.collectors.policy_diagnosis import (ARMS, JOINT_GROUPS, detect_stalls, group_errors, phase_name,
                                                  stage_drops, summarize_teacher_forced, target_indices,
                                                  waypoint_boundaries, waypoint_report)
+from pact_rl.precision import add_bf16_argument, bf16_setting, resolve_bf16
 
 FORMAT = "pact_rl.diagnose_policy/1"
 
@@ -91,7 +92,8 @@ FORMAT = "pact_rl.diagnose_policy/1"
 @dataclass
 class DiagnosePolicyConfig:
     """Fields are the CLI flags (``--stall-eps`` is ``stall_eps``). ``every``: env steps between
-    teacher-forced decisions (None: the policy's ``action_stride``)."""
+    teacher-forced decisions (None: the policy's ``action_stride``). ``bf16``: ``"auto"`` (bf16
+    autocast only where the CPU computes it natively), ``True`` or ``False``."""
 
     checkpoint: str
     out: str
@@ -101,7 +103,7 @@ class DiagnosePolicyConfig:
     max_steps: int = 400
     variant: str = "clean"
     steps: int = 10
-    bf16: bool = False
+    bf16: bool | str = "auto"
     stall_eps: float = 1e-3
     stall_min_steps: int = 20
     threads: int | None = None
@@ -112,6 +114,7 @@ class DiagnosePolicyConfig:
 
         check_choice("task", self.task, TASKS)
         check_choice("variant", self.variant, VARIANTS)
+        self.bf16 = bf16_setting(self.bf16, field="bf16")
         for name, lo in (("seed", 0), ("max_steps", 1), ("steps", 1), ("stall_min_steps", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
@@ -133,7 +136,8 @@ def make_policy(cfg: DiagnosePolicyConfig):
 
     root = pretrained.resolve(cfg.checkpoint)
     load = pretrained.load if pretrained.is_shipped(root) else load_policy
-    policy = load(root, steps=cfg.steps, bf16=cfg.bf16, generator=torch.Generator().manual_seed(cfg.seed))
+    policy = load(root, steps=cfg.steps, bf16=resolve_bf16(cfg.bf16, field="bf16"),
+                  generator=torch.Generator().manual_seed(cfg.seed))
     if policy.action_dim != 14:
         raise ValueError(f"checkpoint: the policy at {cfg.checkpoint} outputs {policy.action_dim}-D actions; the "
                          "diagnosis compares joint-mode (14-D) commands per joint group")
@@ -260,6 +264,7 @@ def run(cfg: DiagnosePolicyConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     policy = make_policy(cfg)
+    print(f"precision: {policy.precision.reason}")
     S, H = policy.action_stride, policy.horizon
     every = cfg.every or S
     env = make_env(cfg, policy)
@@ -307,6 +312,7 @@ def run(cfg: DiagnosePolicyConfig) -> dict:
     result = {"format": FORMAT, "checkpoint": str(cfg.checkpoint), "config": asdict(cfg),
               "policy": {"cameras": list(policy.cameras), "image_size": policy.history_encoder.config.image_size,
                          "horizon": H, "action_stride": S},
+              "precision": policy.precision.as_dict(),
               "seed": cfg.seed, "episode_seed": episode_seed, "joint_groups": JOINT_GROUPS,
               "teacher_forced": tf, "closed_loop": cl,
               "timing_s": {"teacher_forced": t_tf - t_start, "closed_loop": t_cl - t_tf}}
@@ -429,7 +435,7 @@ def parse_args(argv: list[str] | None = None, prog: str | None = None) -> Diagno
     p.add_argument("--max-steps", type=int, default=400)
     p.add_argument("--variant", default="clean")
     p.add_argument("--steps", type=int, default=10, help="Euler steps of the flow sampler")
-    p.add_argument("--bf16", action="store_true")
+    add_bf16_argument(p)  # auto (default) | true | false; --bf16 alone = true
     p.add_argument("--stall-eps", type=float, default=1e-3, help="rad per step below which a joint is still")
     p.add_argument("--stall-min-steps", type=int, default=20, help="shortest stall reported (env steps)")
     p.add_argument("--threads", type=int, default=None)

@@ -6,7 +6,9 @@ comparisons) with the same proposer, writes ``<out>/<protocol>/eval_info.json`` 
 recordings with ``eval.record``), then ``<out>/summary.json`` and a table: success rate with its
 95% Wilson interval, mean approved horizon, proposals per decision, terminations, latency, and
 the reviewer of each row — its class and configuration, and whether it is privileged (the
-simulator-replay reviewer reads simulator state no deployed reviewer has: an upper bound).
+simulator-replay reviewer reads simulator state no deployed reviewer has: an upper bound) — and the
+proposer's bf16 choice (``precision``; ``proposer.options.bf16`` of the ``"policy"`` proposer
+defaults to ``"auto"``: bf16 only where the CPU computes it natively).
 
 The default config is embedded below (``DEFAULT``) and mirrored in ``recipes/evaluate.json``;
 ``--config FILE`` replaces it, ``--set section.key=VALUE`` (JSON values) overrides single fields.
@@ -107,7 +109,7 @@ def summary_row(protocol: str, info: dict) -> dict:
             "mean_approved_horizon": a["mean_approved_horizon"],
             "proposals_per_decision": a["proposals_per_decision"],
             "terminations": a["terminations"], "technical_faults": a["technical_faults"],
-            "decision_latency_p50_s": a["latency_s"]["decision"]["p50"]}
+            "decision_latency_p50_s": a["latency_s"]["decision"]["p50"], "precision": info.get("precision")}
 
 
 def reviewer_cell(row: dict) -> str:
@@ -134,6 +136,8 @@ def print_table(rows: list[dict]) -> None:
         if r["reviewer"] is not None:
             config = ", ".join(f"{k}={v!r}" for k, v in r["reviewer"]["config"].items())
             print(f"{r['protocol']}: {r['reviewer']['class']}({config})")
+    for reason in dict.fromkeys(r["precision"]["reason"] for r in rows if r.get("precision")):
+        print(f"precision: {reason}")
 
 
 # ------------------------------------------------------------------------------------------- main

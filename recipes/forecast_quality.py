@@ -36,6 +36,7 @@ unscaled (1 = identical; the paper's tables scale it by 100).
 Writes ``<out>/forecast_quality.json`` (atomically)::
 
     {"format", "checkpoint", "config", "policy": {cameras, image_size, horizon, variant, ...},
+     "precision": {"bf16", "requested", "reason", "device"},
      "decisions", "episodes": [{"index", "seed", "episode_seed", "planned", "measured", "steps",
                                 "success", "ended"}],
      "metrics": {cam: {"<h>": {"n", "forecast": {"psnr", "ssim"}, "codec": {...},
@@ -55,7 +56,8 @@ as uint8) for checking the alignment offline.
 
     MUJOCO_GL=egl python recipes/forecast_quality.py --checkpoint runs/wam/checkpoints/step-X/policy \\
         --task transfer_cube --episodes 10 --seed 1000 --decisions-per-episode 10 --out runs/forecast \\
-        [--image-size 96] [--cameras top] [--max-steps 400] [--min-decisions 100] [--steps 10] [--bf16]
+        [--image-size 96] [--cameras top] [--max-steps 400] [--min-decisions 100] [--steps 10]
+        [--bf16 auto|true|false]
 
 Cost: one proposal per decision of every episode up to its last measured point, plus 16 replayed
 and rendered steps per measured decision; measuring more points per episode (up to every decision:
@@ -77,6 +79,7 @@ import numpy as np
 import torch
 
 from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
+from pact_rl.precision import add_bf16_argument, bf16_setting, resolve_bf16
 
 FORMAT = "pact_rl.forecast_quality/1"
 PSNR_CAP_DB = 100.0
@@ -91,6 +94,8 @@ class ForecastQualityConfig:
     policy's (the env renders all of the policy's cameras for its history). ``min_decisions``:
     run further episodes (next seeds) until that many decisions are measured, at most
     ``max(episodes, 3 * ceil(min_decisions / decisions_per_episode))`` episodes in all.
+    ``bf16``: ``"auto"`` (bf16 autocast only where the CPU computes it natively), ``True`` or
+    ``False``; the codec's reconstructions use the policy's resolved choice.
     """
 
     checkpoint: str
@@ -107,7 +112,7 @@ class ForecastQualityConfig:
     horizons: tuple = (4, 8, 12, 16)
     margin: int = 3
     steps: int = 10
-    bf16: bool = False
+    bf16: bool | str = "auto"
     sheet_decisions: int = 4
     save_arrays: bool = False
     threads: int | None = None
@@ -118,6 +123,7 @@ class ForecastQualityConfig:
 
         check_choice("task", self.task, TASKS)
         check_choice("variant", self.variant, VARIANTS)
+        self.bf16 = bf16_setting(self.bf16, field="bf16")
         for name, lo in (("episodes", 1), ("seed", 0), ("decisions_per_episode", 1), ("min_decisions", 0),
                          ("max_steps", 1), ("margin", 0), ("steps", 1), ("sheet_decisions", 0)):
             v = getattr(self, name)
@@ -213,7 +219,8 @@ def make_policy(cfg: ForecastQualityConfig):
 
     root = pretrained.resolve(cfg.checkpoint)
     load = pretrained.load if pretrained.is_shipped(root) else load_policy
-    policy = load(root, steps=cfg.steps, bf16=cfg.bf16, generator=torch.Generator().manual_seed(cfg.seed))
+    policy = load(root, steps=cfg.steps, bf16=resolve_bf16(cfg.bf16, field="bf16"),
+                  generator=torch.Generator().manual_seed(cfg.seed))
     if not policy.decodes_previews:
         raise ValueError(f"checkpoint: the policy at {cfg.checkpoint} is a {policy.sampler.flow.config.variant!r} "
                          "model without decoded previews; forecast quality needs a joint-variant policy")
@@ -415,7 +422,7 @@ class _Run:
         rep = replay_proposal(self.replayer, td, chunk, cams, self.bodies, cfg.margin, self.stride)
         t1 = time.perf_counter()
         forecast = {c: proposal["forecast", "image", c][0].float().cpu() for c in cams}
-        recon = {c: codec_reconstruction(self.codec, rep, c, cfg.horizons, cfg.bf16) for c in cams}
+        recon = {c: codec_reconstruction(self.codec, rep, c, cfg.horizons, self.policy.bf16) for c in cams}
         rec = {"episode": ep["index"], "seed": ep["seed"], "decision": decision, "step": ep["steps"],
                "replayed": rep.length,
                "cameras": {c: decision_metrics(forecast[c], rep, c, recon[c], cfg.horizons) for c in cams},
@@ -493,6 +500,7 @@ def run(cfg: ForecastQualityConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     policy, action_mode = make_policy(cfg)
+    print(f"precision: {policy.precision.reason}")
     cams = tuple(cfg.cameras or policy.cameras)
     T, size = policy.horizon, policy.history_encoder.config.image_size
     # the replay is never truncated: it runs a whole chunk even past the env's step limit
@@ -516,6 +524,7 @@ def run(cfg: ForecastQualityConfig) -> dict:
     records = state.records
     result = {
         "format": FORMAT, "checkpoint": str(cfg.checkpoint), "config": cfg.to_json(),
+        "precision": policy.precision.as_dict(),
         "policy": {"cameras": list(policy.cameras), "image_size": size, "horizon": T, "action_mode": action_mode,
                    "variant": policy.sampler.flow.config.variant,
                    "metadata": {k: policy.metadata[k] for k in ("step", "codec_fingerprint", "flow_fingerprint",
@@ -596,7 +605,7 @@ def parse_args(argv: list[str] | None = None) -> ForecastQualityConfig:
     p.add_argument("--horizons", type=int, nargs="+", default=[4, 8, 12, 16])
     p.add_argument("--margin", type=int, default=3, help="object box margin in px")
     p.add_argument("--steps", type=int, default=10, help="Euler steps of the flow sampler")
-    p.add_argument("--bf16", action="store_true")
+    add_bf16_argument(p)  # auto (default) | true | false; --bf16 alone = true
     p.add_argument("--sheet-decisions", type=int, default=4)
     p.add_argument("--save-arrays", action="store_true", help="also write decisions.npz")
     p.add_argument("--threads", type=int, default=None)

@@ -32,7 +32,7 @@ DEFAULT = {
     "eval": {"task": "transfer_cube", "episodes": 100, "seed": 0, "workers": 4, "max_steps": 400,
              "variant": "clean", "cameras": ["top"], "image_size": 96, "action_mode": "joint",
              "instructions": "train", "progress": True},
-    "proposer": {"name": "policy", "options": {"checkpoint": "tiny-transfer-cube", "bf16": True}},
+    "proposer": {"name": "policy", "options": {"checkpoint": "tiny-transfer-cube", "bf16": "auto"}},
     "rows": {
         # "from": an existing run of this row (e.g. a harvest's <harvest>/full) instead of running it
         "full": {"label": "w/o PR (Full)", "protocol": "full", "from": None},

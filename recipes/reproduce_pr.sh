@@ -11,7 +11,9 @@ OUT=${OUT:-runs/pr}
 TRAIN_EPISODES=${TRAIN_EPISODES:-100}; HELDOUT_EPISODES=${HELDOUT_EPISODES:-100}
 CONDITIONS=${CONDITIONS:-"previews current_only copied_current"}; REVIEWER_MIN=${REVIEWER_MIN:-8}
 DIAGNOSE=${DIAGNOSE:-1}
-POLICY="--proposer-option checkpoint=tiny-transfer-cube --proposer-option bf16=true"
+# bf16: the policy's default "auto" (bf16 only on a CPU with AMX/AVX512_BF16; the README's figures
+# ran bf16 on an Intel CPU with AMX; on an AVX2-only CPU auto runs fp32, there 5x faster than bf16)
+POLICY="--proposer-option checkpoint=tiny-transfer-cube"
 pact-rl harvest-proposals $POLICY --episodes $TRAIN_EPISODES --seed 1000 --per-episode 0 --workers 4 \
   --max-steps 400 --out $OUT/harvest_train --quiet
 pact-rl harvest-proposals $POLICY --episodes $HELDOUT_EPISODES --seed 0 --per-episode 0 --workers 4 \

@@ -18,7 +18,9 @@ from pact_rl import pretrained
 from pact_rl.modules.codec import save_codec
 save_codec("runs/codec_tc50/codec", pretrained.load("tiny-transfer-cube").history_encoder.features.codec.float())
 PY
-python recipes/train_wam.py --root data/tc50 --codec runs/codec_tc50/codec --out "$OUT" --bf16 \
+# bf16: train.bf16 and the policy's bf16 default to "auto" (bf16 only on a CPU with AMX/AVX512_BF16,
+# where the README's figures were measured; fp32 on an AVX2-only CPU, where bf16 trains 17x slower)
+python recipes/train_wam.py --root data/tc50 --codec runs/codec_tc50/codec --out "$OUT" \
   --max-steps "$STEPS" --time-limit-min "$MINUTES" --set model.action_stride="$S" --set optim.lr=0.0005 \
   --set train.ckpt_every=0 --set train.ckpt_every_min=10 --set train.keep_ckpts=20 \
   --set eval.every=0 --set eval.train_windows=64 ${EXTRA:-}
@@ -26,11 +28,11 @@ EVAL="--task transfer_cube --episodes 50 --seed 0 --max-steps 400 --workers 2 --
 for ck in "$OUT"/checkpoints/step-*; do
   name=$(basename "$ck")
   [ -f "$OUT/eval/$name/eval_info.json" ] || pact-rl evaluate $EVAL --protocol full --proposer policy \
-    --proposer-option checkpoint="$ck/policy" --proposer-option bf16=true --out "$OUT/eval/$name"
+    --proposer-option checkpoint="$ck/policy" --out "$OUT/eval/$name"
 done
 last=$(ls -d "$OUT"/checkpoints/step-* | tail -1)
 for p in fixed12 fixed6; do
   [ -f "$OUT/eval_$p/eval_info.json" ] || pact-rl evaluate $EVAL --protocol $p --proposer policy \
-    --proposer-option checkpoint="$last/policy" --proposer-option bf16=true --out "$OUT/eval_$p"
+    --proposer-option checkpoint="$last/policy" --out "$OUT/eval_$p"
 done
 python recipes/report_wam.py "$OUT"/eval/step-* --out "$OUT/report"

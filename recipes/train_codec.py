@@ -10,10 +10,14 @@ held-out evaluation uses the *val* episodes' frames. Frames whose size differs f
 
 Loss: reconstruction (``loss.recon`` = "l1" | "l2") + ``loss.ssim_weight`` * (1 - SSIM) +
 ``loss.kl_weight`` * KL(q(z|x) || N(0, I)) (mean over latent elements). AdamW, linear warm-up then
-cosine decay to ``optim.min_lr_ratio * lr``, gradient-norm clipping, optional bf16 autocast on
-CPU (``train.bf16``; with it, ``train.sdpa_backend="auto"`` selects PyTorch's math attention kernel
-for training steps, because the CPU flash-attention backward in bf16 is several times slower than
-in fp32; evaluation keeps the default kernel, the faster one without a backward). Checkpoints ``<out>/checkpoints/step-XXXXXXXX/`` (the codec via
+cosine decay to ``optim.min_lr_ratio * lr``, gradient-norm clipping, bf16 autocast by
+``train.bf16`` (``"auto"``, the default: on only where the device computes bf16 natively — a CPU
+with AMX or AVX512_BF16, CUDA with bf16 — ``true``, ``false``; resolved once at start, printed, and
+saved in ``<out>/run.json``'s ``"precision"``, one entry per invocation; with bf16 on,
+``train.sdpa_backend="auto"`` selects PyTorch's math attention kernel for training steps, because
+the CPU flash-attention backward in bf16 is several times slower than in fp32 (measured on an Intel
+CPU with AMX); evaluation keeps the default kernel, the faster one without a backward). Checkpoints
+``<out>/checkpoints/step-XXXXXXXX/`` (the codec via
 ``save_codec`` + ``train_state.pt`` holding optimizer, scheduler, step, sampler and RNG states)
 are built in a ``.partial`` directory and renamed, so a checkpoint directory is always complete;
 written every ``train.ckpt_every`` steps and at the end, the last ``train.keep_ckpts`` kept.
@@ -27,7 +31,7 @@ or reuses it if it is already there.
 
     MUJOCO_GL=egl python recipes/train_codec.py --root DATASET --out runs/codec \\
         [--config recipes/train_codec.json] [--set optim.lr=1e-3 --set codec.preset=tiny ...] \\
-        [--max-steps N] [--time-limit-min M] [--resume]
+        [--max-steps N] [--time-limit-min M] [--bf16 auto|true|false | --no-bf16] [--resume]
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ import torch
 import torch.nn.functional as F
 
 from pact_rl import training
+from pact_rl.precision import add_bf16_argument, bf16_setting
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".json")
 
@@ -95,7 +100,8 @@ class TrainSection:
     batch_size: int = 16                 # 16 beat 32 per CPU-minute on transfer_cube (more updates)
     max_steps: int = 5000
     time_limit_min: float | None = None
-    bf16: bool = False                   # bf16 autocast (CPU or CUDA)
+    bf16: bool | str = "auto"            # bf16 autocast: "auto" (where the device computes bf16
+                                         # natively: AMX/AVX512_BF16 CPU, CUDA) | true | false
     seed: int = 0
     ckpt_every: int = 500
     keep_ckpts: int = 2
@@ -103,11 +109,14 @@ class TrainSection:
     device: str = "cpu"
     num_threads: int | None = None
     # attention kernel: "auto" (= "math" for training steps under bf16 autocast on CPU, where the
-    # CPU flash-attention backward in bf16 is ~5x slower than fp32's; PyTorch's default choice
+    # CPU flash-attention backward in bf16 is ~5x slower than fp32's (an AMX CPU); PyTorch's default choice
     # otherwise, incl. evaluation, where bf16 flash attention is the fastest) | "default" | "math"
     sdpa_backend: str = "auto"
-    compile: bool = False                # torch.compile the training forward (CPU: ~1.35x faster
-                                         # steps for the tiny codec in bf16, after ~1 min of compiling)
+    compile: bool = False                # torch.compile the training forward (~1.35x faster steps for
+                                         # the tiny codec in bf16 on an AMX CPU, after ~1 min of compiling)
+
+    def __post_init__(self):
+        self.bf16 = bf16_setting(self.bf16, field="train.bf16")
 
 
 @dataclass
@@ -150,7 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (checkpoints, samples, metrics)")
     p.add_argument("--max-steps", type=int)
     p.add_argument("--time-limit-min", type=float)
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None)
+    add_bf16_argument(p, default=None, negative=True,
+                      help="train.bf16: auto (bf16 only where the CPU/GPU computes it natively), true, false; "
+                           "--bf16 alone = true")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set optim.lr=1e-3 (repeatable)")
@@ -417,10 +428,11 @@ def load_checkpoint(path: Path, model, opt, sched, batches: FrameBatches) -> int
 # ------------------------------------------------------------------------------------------- main
 def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
     """Train; returns {"step", "train": last logged terms, "eval": last evaluation, "checkpoint",
-    "images_per_s"}."""
+    "images_per_s", "precision" (the bf16 choice, as run.json records it)}."""
     from tqdm import tqdm
 
     os.environ.setdefault("MUJOCO_GL", "egl")
+    cfg, precision = training.resolve_precision(cfg)  # train.bf16 "auto" -> the bool this run uses
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
     torch.manual_seed(cfg.train.seed)
@@ -428,6 +440,7 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
+    print(f"precision: {precision.reason}")
 
     model = make_model(cfg.codec, cfg.train.device)
     image_size = model.config.image_size
@@ -448,6 +461,11 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
     elif latest_checkpoint(out) is not None:
         raise FileExistsError(f"{checkpoint_dir(out)} holds checkpoints of an earlier run; pass "
                               "--resume to continue it, or another --out")
+    record_file = out / "run.json"  # one entry per invocation (the first run, then every --resume)
+    runs = json.loads(record_file.read_text())["runs"] if resume and record_file.exists() else []
+    runs.append({"precision": precision.as_dict(), **training.machine_record(),
+                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "resumed_from_step": step if resume else None})
+    record_file.write_text(json.dumps({"runs": runs}, indent=2) + "\n")
 
     metrics_log = out / "metrics.jsonl"
     t_start = time.perf_counter()
@@ -499,7 +517,7 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
             f.write(json.dumps({"eval": evals}) + "\n")
     print(f"checkpoint {ckpt}; {images_per_s:.1f} train images/s")
     return {"step": step, "train": terms, "eval": evals, "checkpoint": str(ckpt),
-            "images_per_s": images_per_s}
+            "images_per_s": images_per_s, "precision": precision.as_dict()}
 
 
 def cli(argv=None, parser: argparse.ArgumentParser | None = None) -> dict:

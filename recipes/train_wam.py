@@ -12,8 +12,11 @@ mean/std ``Normalizer``s fitted on the train split (saved with every checkpoint)
 
 Model: ``HistoryEncoder`` (context h_t) + ``FlowTransformer`` trained end to end with
 ``FlowMatchingLoss`` (the paper's CFM objective); the codec stays frozen. AdamW β = (0.9, 0.999),
-ε = 1e-8, weight decay 0.1, linear warm-up then cosine decay, gradient clipping, optional bf16
-autocast. Checkpoints ``<out>/checkpoints/step-XXXXXXXX/`` hold ``policy/`` (a complete
+ε = 1e-8, weight decay 0.1, linear warm-up then cosine decay, gradient clipping, bf16 autocast
+by ``train.bf16``: ``"auto"`` (the default: on only where the device computes bf16 natively — a CPU
+with AMX or AVX512_BF16, CUDA with bf16 — since on an AVX2-only CPU bf16 training ran 17x slower
+than fp32), ``true`` or ``false``; resolved once at start, printed and saved in ``run.json``
+(``"precision"``, ``pact_rl.precision``). Checkpoints ``<out>/checkpoints/step-XXXXXXXX/`` hold ``policy/`` (a complete
 ``pact_rl.modules.actor.load_policy`` directory: weights, configs, normalizer stats and the codec
 with its fingerprint) and ``train_state.pt``; built under ``.partial`` and renamed. ``--resume``
 continues from the newest. Metrics go to a TorchRL logger (``CSVLogger`` by default) and
@@ -26,7 +29,7 @@ NCCL on CUDA); rank 0 logs, evaluates and writes checkpoints.
 
     MUJOCO_GL=egl python recipes/train_wam.py --root DATASET --codec CODEC_CKPT --out runs/wam \\
         [--config recipes/train_wam.json] [--set model.variant="action_only" ...] \\
-        [--max-steps N] [--time-limit-min M] [--bf16] [--resume]
+        [--max-steps N] [--time-limit-min M] [--bf16 auto|true|false | --no-bf16] [--resume]
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ import torch
 import torch.distributed as dist
 
 from pact_rl import training
+from pact_rl.precision import add_bf16_argument, bf16_setting
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".json")
 
@@ -105,7 +109,7 @@ class TrainSection:
     batch_size: int = 32                 # global batch (split across DDP ranks)
     max_steps: int = 2000
     time_limit_min: float | None = None
-    bf16: bool = False
+    bf16: bool | str = "auto"            # "auto": bf16 where the device computes it natively | true | false
     seed: int = 0
     ckpt_every: int = 250
     ckpt_every_min: float = 10.0         # also checkpoint when this many minutes passed since the last
@@ -115,6 +119,9 @@ class TrainSection:
     num_threads: int | None = None
     sdpa_backend: str = "auto"           # see pact_rl.training.autocast
     logger: str = "csv"                  # a torchrl.record.loggers backend: "csv" | "tensorboard" | "wandb" | "mlflow"
+
+    def __post_init__(self):
+        self.bf16 = bf16_setting(self.bf16, field="train.bf16")
 
 
 @dataclass
@@ -167,7 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory")
     p.add_argument("--max-steps", type=int)
     p.add_argument("--time-limit-min", type=float)
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None)
+    add_bf16_argument(p, default=None, negative=True,
+                      help="train.bf16: auto (bf16 only where the CPU/GPU computes it natively), true, false; "
+                           "--bf16 alone = true")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set model.variant=action_only (repeatable)")
@@ -328,9 +337,10 @@ def evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source
     return res
 
 
-def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict) -> dict:
+def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict, precision=None) -> dict:
     """What reproduces a run: the command, the resolved config, the dataset and codec fingerprints,
-    the git commit (and whether the tree had uncommitted changes) and the machine; no absolute
+    the bf16 choice (``precision``: a ``pact_rl.precision.Bf16Choice``; what was requested and
+    why), the git commit (and whether the tree had uncommitted changes) and the machine; no absolute
     local path (``pact_rl.training.portable_path``). ``elapsed_s`` / ``steps`` are filled in as
     the invocation goes (:func:`update_run_record`)."""
     import subprocess
@@ -345,7 +355,8 @@ def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict) -> dict:
 
     config = recorded_config(cfg)
     command = training.portable_command([sys.executable, *(sys.argv if argv is None else [__file__, *argv])])
-    return {"command": command, "config": config, "dataset": dataset_info, "commit": git("rev-parse", "HEAD") or None,
+    return {"command": command, "config": config, "dataset": dataset_info,
+            "precision": None if precision is None else precision.as_dict(), "commit": git("rev-parse", "HEAD") or None,
             "dirty": bool(git("status", "--porcelain", "--untracked-files=no")), **training.machine_record(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "elapsed_s": 0.0, "steps": 0, "finished": False}
 
@@ -459,7 +470,7 @@ def _distributed() -> tuple[int, int]:
 
 def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     """Train; returns {"step", "train": last logged terms, "eval": last evaluation, "checkpoint",
-    "windows_per_s", "codec_fingerprint"}."""
+    "windows_per_s", "codec_fingerprint", "precision" (the bf16 choice, as run.json records it)}."""
     from tqdm import tqdm
 
     from pact_rl.data.cache import FeatureCache, dataset_fingerprint
@@ -472,6 +483,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     from pact_rl.modules.history_config import parse_allocation
 
     os.environ.setdefault("MUJOCO_GL", "egl")
+    cfg, precision = training.resolve_precision(cfg)  # train.bf16 "auto" -> the bool this run uses
     rank, world = _distributed()
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
@@ -553,10 +565,11 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
         (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
         record_file = out / "run.json"  # one entry per invocation (the first run, then every --resume)
         runs = json.loads(record_file.read_text())["runs"] if resume and record_file.exists() else []
-        runs.append({**run_record(cfg, argv, dataset_info), "resumed_from_step": step if resume else None})
+        runs.append({**run_record(cfg, argv, dataset_info, precision), "resumed_from_step": step if resume else None})
         record_file.write_text(json.dumps({"runs": runs}, indent=2) + "\n")
         logger = make_logger(cfg)
         n_params = sum(p.numel() for p in params)
+        print(f"precision: {precision.reason}")
         print(f"dataset {ds.root}: {len(train_sampler.index)} train windows ({len(split.train)} episodes), "
               f"{len(val_sampler.index) if val_sampler else 0} held-out; cameras {list(cams)}; history "
               f"{cfg.model.allocation} (N={spec.history}, action_stride {spec.stride}); variant {flow.config.variant}; "
@@ -623,7 +636,8 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     bar.close()
     elapsed = time.perf_counter() - t0
     result = {"step": step, "train": terms, "eval": {}, "checkpoint": None,
-              "windows_per_s": seen / max(1e-9, elapsed), "codec_fingerprint": fp, "elapsed_s": elapsed}
+              "windows_per_s": seen / max(1e-9, elapsed), "codec_fingerprint": fp, "elapsed_s": elapsed,
+              "precision": precision.as_dict()}
     if rank == 0:
         ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch,
                                batch_pos + 1, dataset_info)

@@ -1,5 +1,6 @@
 """``pact-rl demo``: the model demo (``pact_rl.demo``) and the scripted-expert demo behind ``--expert``."""
 
+import json
 
 import numpy as np
 import pytest
@@ -64,3 +65,10 @@ def test_model_demo_end_to_end(tmp_path, capsys):
     assert (tmp_path / "forecast_vs_reality.png").is_file() and (tmp_path / "protocols.png").is_file()
     assert "forecast vs reality:" in out and "proposals/decision" in out
     assert any(line.split()[:1] == ["pr"] for line in out.splitlines())
+    # the policy's bf16 is "auto": the choice and why in the header and in every eval_info.json
+    from pact_rl.precision import resolve_bf16
+
+    auto = resolve_bf16("auto")
+    assert out.startswith(f"precision: {auto.reason}\n")
+    for protocol in ("pr", "full"):
+        assert json.loads((tmp_path / protocol / "eval_info.json").read_text())["precision"] == auto.as_dict()

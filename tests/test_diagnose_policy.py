@@ -80,6 +80,7 @@ def test_cli_writes_the_json_and_plots(run_out, policy_dir):
     data = json.loads((run_out / "diagnose_policy.json").read_text())
     assert data["format"] == "pact_rl.diagnose_policy/1" and data["checkpoint"] == str(policy_dir)
     assert data["policy"]["action_stride"] == STRIDE and data["seed"] == SEED
+    assert data["precision"]["requested"] == "auto" and "CPU capability" in data["precision"]["reason"]
     tf, cl = data["teacher_forced"], data["closed_loop"]
     assert tf["every"] == STRIDE and tf["expert_steps"] == MAX_STEPS and tf["decisions"] == MAX_STEPS // STRIDE
     assert set(tf["overall"]["policy"]) == {"left_arm", "left_gripper", "right_arm", "right_gripper"}

@@ -196,7 +196,9 @@ def test_eval_info_fields(tmp_path):
     info = evaluate(task="transfer_cube", protocol="pr", proposer=HoldProposer(), reviewer=TableReviewer({}, 8),
                     episodes=1, max_steps=4, image_size=16, out=str(tmp_path), progress=False)
     on_disk = json.loads((tmp_path / "eval_info.json").read_text())
-    assert set(on_disk) == {"config", "reviewer", "privileged", "seeds", "action_stride", "wall_s", "aggregate", "episodes"}
+    assert set(on_disk) == {"config", "reviewer", "privileged", "precision", "seeds", "action_stride", "wall_s",
+                            "aggregate", "episodes"}
+    assert on_disk["precision"] is None  # issue 22 §2: the proposer's bf16 choice; HoldProposer has none
     assert on_disk["privileged"] is False and on_disk["reviewer"]["class"] == "TableReviewer"
     assert set(on_disk["reviewer"]) == {"name", "class", "config", "privileged"}
     ep = on_disk["episodes"][0]

@@ -198,6 +198,7 @@ def test_recipe_writes_the_metrics_json(result, policy_dir):
     data = json.loads((out / "forecast_quality.json").read_text())
     assert data["format"] == "pact_rl.forecast_quality/1" and data["checkpoint"] == str(policy_dir)
     assert data["config"]["decisions_per_episode"] == 2 and data["config"]["image_size"] == SIZE
+    assert data["config"]["bf16"] == "auto" and data["precision"]["requested"] == "auto"
     assert data["planned_decisions"] == [0, 2] and data["decisions"] == 2 and len(data["records"]) == 2
     assert [r["step"] for r in data["records"]] == [0, 32]
     assert data["object_bodies"] == ["box"] and data["horizons"] == [4, 8, 12, 16]

@@ -290,3 +290,22 @@ def test_update_appends_evaluations_and_ships_a_reviewer(ckpt, tmp_path):
     with pytest.raises(FileNotFoundError):  # not a reviewer: nothing copied, the record unchanged
         ep.main(["--update", NAME, "--out-root", str(root), "--reviewer", str(tmp_path / "rev")])
     assert pretrained.info(NAME, root=root) == record
+
+
+def test_policy_proposer_bf16_option(ckpt, shipped):
+    """--proposer-option bf16=false|true|auto: a string "false" is fp32 (it once turned bf16 on), auto is
+    the precision rule's choice; anything else is refused before loading. load / load_policy take "auto"."""
+    from pact_rl.modules.actor import load_policy, policy_proposer
+    from pact_rl.precision import resolve_bf16
+
+    path, auto = str(ckpt / "policy"), resolve_bf16("auto").enabled
+    for value, enabled in (("false", False), ("true", True), (False, False), ("auto", auto)):
+        policy = policy_proposer("transfer_cube", checkpoint=path, image_size=32, steps=2, bf16=value)
+        assert policy.bf16 is enabled and policy.precision.enabled is enabled
+    default = policy_proposer("transfer_cube", checkpoint=path, image_size=32, steps=2)
+    assert default.precision.requested == "auto" and "CPU capability" in default.precision.reason
+    with pytest.raises(ValueError, match="proposer option bf16: expected auto, true or false.*'sometimes'"):
+        policy_proposer("transfer_cube", checkpoint=path, image_size=32, steps=2, bf16="sometimes")
+    assert load_policy(path, steps=2, bf16="auto").bf16 is auto
+    assert pretrained.load(NAME, root=shipped, steps=2, bf16="auto").precision.requested == "auto"
+    assert pretrained.load(NAME, root=shipped, steps=2).bf16 is False  # the Python default: fp32

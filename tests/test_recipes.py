@@ -38,6 +38,21 @@ def test_benchmark_smoothing_smoke(tmp_path, capsys):
     assert "ratio smoothed/raw jerk at boundaries" in capsys.readouterr().out
 
 
+def test_benchmark_policy_precision_quick(tmp_path, capsys):
+    """The shipped policy in fp32 and bf16 side by side, with the CPU and what auto picks (one Euler step)."""
+    from pact_rl.precision import resolve_bf16
+
+    result = _load("benchmark_policy").main(["--only", "precision", "--repeats", "1", "--steps", "1",
+                                             "--json", str(tmp_path / "p.json")])
+    r = result["precision"]
+    assert r["fp32"]["p50"] > 0 and r["bf16"]["p50"] > 0
+    assert r["bf16_over_fp32_p50"] == r["bf16"]["p50"] / r["fp32"]["p50"]
+    assert r["auto"] == resolve_bf16("auto").as_dict() and r["cpu_capability"] and r["threads"] >= 1
+    out = capsys.readouterr().out
+    assert f"torch capability {r['cpu_capability']}" in out and "ratio bf16 / fp32 (p50)" in out
+    assert json.loads((tmp_path / "p.json").read_text())["precision"]["steps"] == 1
+
+
 @pytest.mark.slow
 def test_benchmark_policy_runs(tmp_path):
     """All allocations, K/V reuse and bf16 in fresh processes (~2 min on 2 cores): slow, out of CI."""

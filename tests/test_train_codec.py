@@ -108,6 +108,11 @@ def test_cli_overrides(train_codec, tmp_path):
                                             "--set", "codec.overrides.image_size=32", "--bf16"])
     assert (cfg.optim.lr, cfg.loss.recon, cfg.train.max_steps, cfg.train.bf16) == (3e-4, "l2", 7, True)
     assert cfg.codec.overrides == {"image_size": 32} and not resume
+    for extra, want in (([], "auto"), (["--bf16", "false"], False), (["--no-bf16"], False),
+                        (["--bf16", "auto"], "auto"), (["--bf16", "true"], True)):
+        assert train_codec.parse_config(["--root", "x", *extra])[0].train.bf16 == want, extra
+    with pytest.raises(ValueError, match="train.bf16: expected auto, true or false"):
+        train_codec.parse_config(["--root", "x", "--set", "train.bf16=2"])
     with pytest.raises(ValueError, match="unknown field"):
         train_codec.parse_config(["--root", "x", "--set", "optim.lrr=1"])
     with pytest.raises(SystemExit):
@@ -210,6 +215,11 @@ def test_bf16_step_and_attention_choice(train_codec, dataset, tmp_path):
     r = train_codec.cli(["--root", str(dataset), "--out", str(tmp_path / "bf"), *TINY,
                          "--max-steps", "2", "--bf16"])
     assert r["step"] == 2 and math.isfinite(r["train"]["loss"]) and r["eval"]["ssim"] > -1
+    # --bf16 forces bf16; run.json records the choice and why, one entry per invocation
+    runs = json.loads((tmp_path / "bf" / "run.json").read_text())["runs"]
+    assert len(runs) == 1 and runs[0]["precision"] == r["precision"]
+    assert (r["precision"]["bf16"], r["precision"]["requested"]) == (True, "true")
+    assert "CPU capability" in r["precision"]["reason"] and runs[0]["cpu_capability"]
     with pytest.raises(ValueError, match="sdpa_backend"):
         train_codec.autocast("cpu", True, "flashy")
     q = torch.randn(1, 1, 4, 8, requires_grad=True)

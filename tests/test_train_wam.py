@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from pact_rl.precision import resolve_bf16
 from pact_rl.training import recorded_path
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -62,6 +63,19 @@ def _args(setup, out, *extra):
 def test_config_file_matches_dataclass(train_wam):
     on_file = json.loads((RECIPES / "train_wam.json").read_text())
     assert train_wam.config_from_dict(on_file) == train_wam.TrainWAMConfig()
+
+
+def test_bf16_flag_and_config(train_wam):
+    """train.bf16: "auto" by default; --bf16 [auto|true|false], --bf16 alone, --no-bf16, --set; bad
+    values name the field."""
+    base = ["--root", "r", "--codec", "c"]
+    assert train_wam.TrainWAMConfig().train.bf16 == "auto"
+    for extra, want in (([], "auto"), (["--bf16"], True), (["--bf16", "false"], False), (["--no-bf16"], False),
+                        (["--bf16", "auto"], "auto"), (["--set", "train.bf16=true"], True),
+                        (["--set", "train.bf16=off"], False)):
+        assert train_wam.parse_config(base + extra)[0].train.bf16 == want, extra
+    with pytest.raises(ValueError, match="train.bf16: expected auto, true or false.*'sometimes'"):
+        train_wam.parse_config(base + ["--set", "train.bf16=sometimes"])
 
 
 def test_cli_requires_dataset_and_codec(train_wam):
@@ -166,6 +180,10 @@ def test_run_record_per_invocation(train_wam, setup, tmp_path):
         # each invocation's wall time and the machine are read from the record, not from a note
         assert r["finished"] and r["elapsed_s"] > 0 and r["steps"] == r["config"]["train"]["max_steps"]
         assert r["cpu_count"] == os.cpu_count() and r["torch"] == torch.__version__ and r["threads"] >= 1
+        assert r["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and "cpu_model" in r
+        # the bf16 choice: requested "auto" (the default), resolved once; the config holds what ran
+        assert r["precision"] == resolve_bf16("auto").as_dict()
+        assert r["config"]["train"]["bf16"] is r["precision"]["bf16"]
     # no absolute local path anywhere in run.json or the checkpoint's policy.json; the recorded
     # dataset root still names the dataset
     policy_json = json.loads(next((out / "checkpoints").glob("step-*/policy/policy.json")).read_text())

@@ -175,14 +175,15 @@ def _check(what: str, folder: Path, got: str, meta: dict, key: str) -> None:
                          f"records {key}={want}; the folder was modified or mixes checkpoints")
 
 
-def load(name: str | os.PathLike, *, root: str | os.PathLike | None = None, steps: int = 10, bf16: bool = False,
-         generator=None, map_location="cpu", reuse_context_kv: bool = True):
+def load(name: str | os.PathLike, *, root: str | os.PathLike | None = None, steps: int = 10,
+         bf16: bool | str | None = False, generator=None, map_location="cpu", reuse_context_kv: bool = True):
     """A :class:`pact_rl.modules.actor.PactWAMPolicy` from a shipped name (or a shipped folder's path).
 
     Checks the file types, the Hugging Face configs and the codec / flow / history fingerprints
     (module docstring). The codec is ``policy.history_encoder.features.codec`` (also the previews'
-    decoder); ``policy.metadata`` is the folder's ``policy.json``. ``steps``, ``bf16``,
-    ``generator``, ``reuse_context_kv`` as in :func:`pact_rl.modules.actor.load_policy`."""
+    decoder); ``policy.metadata`` is the folder's ``policy.json``. ``steps``, ``bf16`` (``False``:
+    fp32, ``True``, or ``"auto"``: bf16 where the device computes it natively), ``generator``,
+    ``reuse_context_kv`` as in :func:`pact_rl.modules.actor.load_policy`."""
     from pact_rl.modules.actor import assemble_policy
     from pact_rl.modules.codec import codec_fingerprint, load_codec
     from pact_rl.modules.flow import flow_fingerprint, load_flow

@@ -335,3 +335,17 @@ def test_reviewer_record_is_json_and_checked_before_any_episode(monkeypatch):
     monkeypatch.setattr(ev, "make_batched_env", no_env)
     with pytest.raises(TypeError, match=r"Broken.config\(\) must return a dict, got list"):
         evaluate(protocol="pr", reviewer=Broken({}, 8), **SMALL)
+
+
+def test_eval_info_records_the_proposers_precision(tmp_path):
+    """eval_info.json's "precision": the proposer's bf16 choice and why; None for a proposer without one."""
+    from pact_rl.precision import resolve_bf16
+
+    class Bf16Hold(HoldProposer):
+        precision = resolve_bf16("auto")
+
+    info = evaluate(protocol="fixed12", proposer=Bf16Hold(), episodes=1, workers=1, out=str(tmp_path), **SMALL)
+    on_disk = json.loads((tmp_path / "eval_info.json").read_text())
+    assert on_disk["precision"] == info["precision"] == Bf16Hold.precision.as_dict()
+    assert on_disk["precision"]["requested"] == "auto" and "CPU capability" in on_disk["precision"]["reason"]
+    assert evaluate(protocol="fixed12", episodes=1, **SMALL)["precision"] is None  # the scripted proposer

@@ -19,8 +19,8 @@ from pact_rl.modules.reviewers import VLMReviewer
 from tests.collectors.openai_server import OpenAIServer, Reply, answer, request_horizon, request_text
 
 N_PROPOSALS = 260  # × 4 = 1,040 requests
-CLIENT_TIMEOUT_S = 1.0  # generous: a loaded 2-core CI box must not time out valid answers
-DEADLINE_S = 4.0
+CLIENT_TIMEOUT_S = 2.0  # generous: a loaded 2-core CI box must not time out valid answers (1.0 s did, once, in a full run on an AVX2 AMD EPYC)
+DEADLINE_S = 6.0
 FAULTS = {  # name: (probability per request, kind the controller must report)
     "timeout": (0.04, "timeout"),
     "http5xx": (0.05, "transport"),

@@ -289,6 +289,8 @@ def test_real_policy_harvest_has_decoded_previews(tmp_path):
                             episodes=1, seed=1000, per_episode=0, max_steps=65, progress=False)
     loaded = load_proposals(out)
     assert rec["proposals"] == len(loaded) == 2 and rec["invalid"] == 0
+    assert (rec["precision"]["bf16"], rec["precision"]["requested"]) == (True, "true")  # bf16 forced on
+    assert json.loads((out / "harvest.json").read_text())["precision"] == rec["precision"]
     for p in loaded:
         assert p.source["previews"] == "decoded"
         assert (p.source["proposer"], p.source["checkpoint"]) == ("policy", "tiny-transfer-cube")

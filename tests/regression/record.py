@@ -75,12 +75,14 @@ def record_run(S, policy, reviewer, name: str, store) -> dict:
     return tr
 
 
-def layer1_differences(S, policy, reviewer, record: dict, store, limit: int = 0) -> dict:
-    """Largest differences of every recorded decision (the first ``limit`` of each run, if > 0)
-    replayed here from the record."""
+def layer1_differences(S, policy, reviewer, record: dict, store, limit: int = 0, runs=None) -> dict:
+    """Largest differences of every recorded decision (the first ``limit`` of each run, if > 0;
+    the runs named in ``runs``, default all) replayed here from the record."""
     out = {"chunk": 0.0, "latents": 0.0, "p_ok": 0.0, "env_chunk": 0.0, "env": 0.0, "discrete_equal": True}
     an = policy.sampler.action_normalizer
     for name, run in record["runs"].items():
+        if runs and name not in runs:
+            continue
         protocol, _ = S.parse_run(name)
         for want in run["layer1"][: limit or None]:
             noise = [tuple(store.get(r) for r in refs) for refs in want["noise"]]
@@ -124,7 +126,7 @@ def _worker(args) -> int:
     record, store = S.load_record()
     reviewer = S.load_reviewer(S.reviewer_path(record["reviewer"]["checkpoint"]))
     policy = S.load_policy(bf16=args.bf16)
-    res = {"cpu": S.cpu_info(), "layer1": layer1_differences(S, policy, reviewer, record, store, args.limit)}
+    res = {"cpu": S.cpu_info(), "layer1": layer1_differences(S, policy, reviewer, record, store, args.limit, args.runs)}
     name, first = next(iter(record["runs"].items()))  # the raw first chunk, to compare processes directly
     want = first["layer1"][0]
     got = S.replay_decision(policy, S.parse_run(name)[0], reviewer, want["inputs"], store,
@@ -137,7 +139,7 @@ def _worker(args) -> int:
 
 
 def run_worker(env_extra: dict, *, threads: int = 0, bf16: bool = False, closed_loop: bool = False,
-               limit: int = 0, timeout: float = 1800) -> dict:
+               limit: int = 0, runs=(), timeout: float = 1800) -> dict:
     """Run :func:`_worker` in a fresh process with ``env_extra`` set; returns its result."""
     env = {**os.environ, **env_extra, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     cmd = [sys.executable, "-m", "tests.regression.record", "--worker"]
@@ -145,6 +147,7 @@ def run_worker(env_extra: dict, *, threads: int = 0, bf16: bool = False, closed_
     cmd += ["--bf16"] if bf16 else []
     cmd += ["--closed-loop"] if closed_loop else []
     cmd += ["--decisions", str(limit)] if limit else []
+    cmd += [a for r in runs for a in ("--run", r)]
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     proc = subprocess.run(cmd, env={**env, "PYTHONPATH": root + os.pathsep + env.get("PYTHONPATH", "")},
                           cwd=root, capture_output=True, text=True, timeout=timeout)
@@ -169,7 +172,8 @@ def measure(S, args) -> int:
           f"ENV_ATOL {S.ENV_ATOL:g} FIRST_ATOL {S.FIRST_ATOL:g} STEP_TOL {S.STEP_TOL}")
     for label, env, threads, bf16 in cases:
         t0 = time.perf_counter()
-        res = run_worker(env, threads=threads, bf16=bf16, closed_loop=args.closed_loop, limit=args.limit)
+        res = run_worker(env, threads=threads, bf16=bf16, closed_loop=args.closed_loop, limit=args.limit,
+                         runs=args.runs)
         l1 = res["layer1"]
         print(f"- {label} ({time.perf_counter() - t0:.0f} s): layer 1 max |Δ| chunk {l1['chunk']:.2g} rad, "
               f"latents {l1['latents']:.2g}, p_ok {l1['p_ok']:.2g}, env-rate commands {l1['env_chunk']:.2g}, "
@@ -186,7 +190,7 @@ def measure(S, args) -> int:
     policy = S.load_policy(bf16=S.BF16)
     with torch.no_grad():
         policy.sampler.flow.head_action.weight[0, 0] += 1e-3
-    l1 = layer1_differences(S, policy, reviewer, record, store, limit=args.limit)
+    l1 = layer1_differences(S, policy, reviewer, record, store, limit=args.limit, runs=args.runs)
     print(f"- for scale, one flow weight +1e-3 (head_action.weight[0, 0]): layer 1 max |Δ| chunk {l1['chunk']:.2g} rad, "
           f"latents {l1['latents']:.2g}, p_ok {l1['p_ok']:.2g}", flush=True)
     return 0
@@ -202,6 +206,8 @@ def main(argv=None) -> int:
     p.add_argument("--closed-loop", action="store_true", help="with --measure: rerun the closed loops there too")
     p.add_argument("--decisions", dest="limit", type=int, default=0,
                    help="with --measure: replay only the first N decisions of each run (default all)")
+    p.add_argument("--run", dest="runs", action="append", default=[],
+                   help="with --measure: replay only this run (e.g. pr/seed0; repeatable; default all)")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--threads", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--bf16", action="store_true", help=argparse.SUPPRESS)

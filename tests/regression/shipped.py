@@ -240,8 +240,10 @@ def collect(policy, protocol: str, seed: int, *, reviewer=None, max_steps: int =
                                image_size=IMAGE_SIZE, max_steps=MAX_STEPS, seed=int(seed))
     parts, n = [], 0
     tap = noise_tap(policy) if record_noise else contextlib.nullcontext([])
+    # one frame per batch: the loop stops at the first done (a batch of a chunk's length would run
+    # up to 63 more aborted episodes after an abort at step 0); the trace is the same either way
     with tap as calls:  # the collector calls the policy once while it is built (its output spec)
-        collector = Collector(env_fn, executor, frames_per_batch=executor.n_steps, total_frames=-1)
+        collector = Collector(env_fn, executor, frames_per_batch=1, total_frames=-1)
         try:
             for batch in collector:
                 batch = batch.reshape(-1)

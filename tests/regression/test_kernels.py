@@ -20,8 +20,8 @@ def test_emulated_isa_changes_kernels_within_tolerance():
     if cap.upper() == "DEFAULT":
         pytest.skip("this CPU already runs ATen's scalar kernels: no lower ISA to emulate")
     env = R.emulation_below(cap)
-    here = R.run_worker({}, limit=1)
-    there = R.run_worker(env, limit=1)
+    here = R.run_worker({}, limit=2, runs=("pr/seed0",))  # two decisions: the policy, reviewer, controller
+    there = R.run_worker(env, limit=2, runs=("pr/seed0",))
     l1 = there["layer1"]
     moved = float((torch.tensor(here["first_chunk"]) - torch.tensor(there["first_chunk"])).abs().max())
     assert moved > 0.0, (f"{env} changed nothing on {there['cpu']} (the first chunk is bit-identical to the "

@@ -19,22 +19,6 @@ from tests.regression import shipped as S
 RUN = "pr/seed0"
 
 
-@pytest.fixture(scope="module")
-def recorded():
-    return S.load_record()
-
-
-@pytest.fixture(scope="module")
-def policy():
-    S.deterministic()
-    return S.load_policy(bf16=S.BF16)
-
-
-@pytest.fixture(scope="module")
-def reviewer(recorded):
-    return S.load_reviewer(S.reviewer_path(recorded[0]["reviewer"]["checkpoint"]))
-
-
 @contextlib.contextmanager
 def weight_perturbed(policy, reviewer, monkeypatch):
     w = policy.sampler.flow.head_action.weight

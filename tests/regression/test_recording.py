@@ -1,6 +1,6 @@
 """What an evaluation recording holds, read back with rerun's reader (``rerun.chunk.RrdReader``).
 
-One short PR episode of the shipped policy (``tiny-transfer-cube``, bf16) with its learned reviewer
+One short PR episode of the shipped policy (``tiny-transfer-cube``, bf16 where the CPU has it) with its learned reviewer
 (the one shipped with it) is evaluated with
 ``record=True``; its ``.rrd`` must hold the camera stream at every step, for every decision the
 previews of the settled proposal under ``forecast/<cam>`` at step + 4/8/12/16 (the same images as
@@ -85,7 +85,7 @@ def episode(tmp_path_factory):
     S.deterministic()
     out = tmp_path_factory.mktemp("rec")
     info = evaluate(task=S.TASK, protocol="pr", proposer="policy",
-                    proposer_options={"checkpoint": S.POLICY, "bf16": True},
+                    proposer_options={"checkpoint": S.POLICY, "bf16": "auto"},
                     reviewer=VetoFirstProposal(S.load_reviewer(checkpoint)),
                     episodes=1, seed=0, workers=1, out=str(out), record=True, max_steps=MAX_STEPS,
                     cameras=(CAM,), image_size=S.IMAGE_SIZE, progress=False)
