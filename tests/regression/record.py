@@ -78,6 +78,8 @@ def record_run(S, policy, reviewer, name: str, store) -> dict:
 def layer1_differences(S, policy, reviewer, record: dict, store, limit: int = 0, runs=None) -> dict:
     """Largest differences of every recorded decision (the first ``limit`` of each run, if > 0;
     the runs named in ``runs``, default all) replayed here from the record."""
+    import torch
+
     out = {"chunk": 0.0, "latents": 0.0, "p_ok": 0.0, "env_chunk": 0.0, "env": 0.0, "discrete_equal": True}
     an = policy.sampler.action_normalizer
     for name, run in record["runs"].items():
@@ -88,8 +90,6 @@ def layer1_differences(S, policy, reviewer, record: dict, store, limit: int = 0,
             noise = [tuple(store.get(r) for r in refs) for refs in want["noise"]]
             got = S.replay_decision(policy, protocol, reviewer, want["inputs"], store, noise=noise)
             for refs, call in zip(want["samples"], got["calls"]):
-                import torch
-
                 wa = an.denormalize(torch.as_tensor(store.get(refs[0])))
                 out["chunk"] = max(out["chunk"], float((wa - an.denormalize(call["sample"][0])).abs().max()))
                 if len(refs) > 1:
@@ -108,7 +108,6 @@ def closed_loop_differences(S, policy, reviewer, record: dict, store) -> dict:
     out = {}
     for name, want in record["runs"].items():
         problems, report = S.check_closed_loop(policy, reviewer, name, want, store)
-        protocol, seed = S.parse_run(name)
         out[name] = {**report, "recorded_end_step": want["end_step"], "recorded_success": want["success"],
                      "problems": problems}
     return out

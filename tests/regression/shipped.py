@@ -275,11 +275,9 @@ def outcome(data) -> dict:
 def trace(data) -> dict:
     """The closed-loop part of the record of one run ``[T]``."""
     status = data["pr", "status"].reshape(data.shape[0], -1)
-    decisions = []
-    for t in decision_steps(data):
-        decisions.append({"step": t, "k": int(data["approved_k"].reshape(-1)[t]),
-                          "status": "".join(STATUS_LETTERS[int(c)] for c in status[t]),
-                          "proposals": int(data["pr", "proposals"].reshape(-1)[t])})
+    k, proposals = data["approved_k"].reshape(-1), data["pr", "proposals"].reshape(-1)
+    decisions = [{"step": t, "k": int(k[t]), "status": "".join(STATUS_LETTERS[int(c)] for c in status[t]),
+                  "proposals": int(proposals[t])} for t in decision_steps(data)]
     return {**outcome(data), "decisions": decisions,
             "action": [[round(float(v), 7) for v in row] for row in data["action"].reshape(data.shape[0], -1)],
             "state": [[round(float(v), 7) for v in row]
@@ -557,11 +555,6 @@ def check_closed_loop(policy, reviewer, name: str, want: dict, store: ArrayStore
     report = {"decisions": len(got["decisions"]), "on_recorded_inputs": equal, "end_step": got["end_step"],
               "success": got["success"], "complete": complete}
     return out, report
-
-
-def max_action_difference(a: dict, b: dict) -> float:
-    n = min(len(a["action"]), len(b["action"]))
-    return float(np.abs(np.asarray(a["action"][:n]) - np.asarray(b["action"][:n])).max())
 
 
 def load_record() -> tuple[dict, ArrayStore]:
