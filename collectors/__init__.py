@@ -12,6 +12,7 @@ Where things live (``pact_rl.collectors.<file>``):
 * ``proposers``   — ``ScriptedNoisyProposer`` and the proposer registry (``"scripted"``, ``"policy"``);
 * ``smoothing``   — ``KalmanActionSmoother`` (filterpy) and the boundary-jerk metric;
 * ``evaluate``    — ``evaluate`` / ``EvalConfig``: matched-seed evaluation writing ``eval_info.json``;
+* ``eval_info``   — what it writes: aggregates, LeRobot's summary, provenance, ``write_json_atomic``;
 * ``diagnostics`` — saved proposals and the FA/FR review diagnostics;
 * ``harvest``     — ``harvest_proposals``: a policy's own proposals from w/o-PR episodes, with decoded
   previews and replay labels (the diagnostic set and the learned reviewer's training data).

@@ -20,7 +20,13 @@ import numpy as np
 
 from pact_rl.modules.review_contract import CHECKPOINTS, STATUSES  # the contract's constants, re-exported
 
-__all__ = ["CHECKPOINTS", "STATUSES", "effective_blocked", "select_prefix"]
+__all__ = ["CHECKPOINTS", "STATUSES", "PROTOCOLS", "PROTOCOL_HORIZON", "effective_blocked", "select_prefix"]
+
+# The execution protocols: "pr" executes the prefix this controller approves; the baselines always
+# execute a fixed prefix of this many actions (full chunk, Fixed-12, Fixed-6). Here, with no torch
+# import, so the command line lists them without one; ``pact_rl.collectors.planner`` re-exports them.
+PROTOCOL_HORIZON = {"full": 16, "fixed12": 12, "fixed6": 6}
+PROTOCOLS = ("pr", *PROTOCOL_HORIZON)
 
 
 def _as_mapping(value, field: str, *, partial: bool = False) -> dict[int, object]:

@@ -353,36 +353,49 @@ def make_expert_proposals(task: str, out_dir, *, n: int, seed: int = 0, noise_st
 
 def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
     """Register ``diagnose-review`` on an ``argparse`` subparsers object."""
-    from pact_rl.cli import _option  # KEY=VALUE (JSON value), as ``pact-rl evaluate --proposer-option``
+    from pact_rl.cli import _option  # KEY=VALUE, read against the reviewer's signature, as ``pact-rl evaluate``
+    from pact_rl.cli import API_KEY_ENV_HELP, INPUTS_HELP, add_json_argument, api_key_env
 
-    p = sub.add_parser("diagnose-review", help="FA/FR of a reviewer on saved proposals with replay labels, "
-                                               "per reviewer-input condition")
+    what = "FA/FR of a reviewer on saved proposals with replay labels, per reviewer-input condition"
+    p = sub.add_parser("diagnose-review", help=what,
+                       description=f"{what[0].upper()}{what[1:]}. FA: the share of failed prefixes that "
+                                   f"the reviews and the controller let execute (k >= h); FR: the share of "
+                                   f"qualified prefixes they held back (k < h).")
     p.add_argument("proposals_dir", metavar="PROPOSALS_DIR", help="directory of proposal_*.npz files")
     p.add_argument("--reviewer", required=True, choices=("replay", "vlm", "learned"),
-                   help="learned: --reviewer-option checkpoint=PATH; a PATH with '{inputs}' names one "
-                        "reviewer per input condition (each trained on that input), e.g. "
+                   help="replay (replays each prefix on the simulator; privileged), vlm (an OpenAI-compatible "
+                        "vision-language model server) or learned: --reviewer-option checkpoint=PATH; a PATH "
+                        "with '{inputs}' names one reviewer per input condition (each trained on that input), e.g. "
                         "checkpoint=runs/pr/reviewer_{inputs}/reviewer")
     p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root, e.g. http://127.0.0.1:8000/v1")
-    p.add_argument("--model", default=None, help="vlm: model name")
-    p.add_argument("--api-key-env", default="OPENAI_API_KEY",
-                   help="vlm: environment variable holding the API key; 'none' for a server without keys")
+    p.add_argument("--model", default=None, help="vlm: the model name the server serves")
+    p.add_argument("--api-key-env", default="OPENAI_API_KEY", type=api_key_env, help=API_KEY_ENV_HELP)
     p.add_argument("--timeout-s", type=float, default=None,
                    help="vlm: socket timeout of one request, at most --deadline-s (default: the deadline)")
     p.add_argument("--deadline-s", type=float, default=120.0,
                    help="deadline of each review request, from when it starts (seconds)")
     p.add_argument("--reviewer-option", type=_option, action="append", metavar="KEY=VALUE",
-                   help="extra reviewer argument (JSON value), repeatable, e.g. token_field=max_tokens "
+                   help="reviewer argument, read as its parameter's type, repeatable, e.g. token_field=max_tokens "
                         "temperature=0 for vlm")
-    p.add_argument("--conditions", nargs="+", default=list(INPUT_CONDITIONS), choices=INPUT_CONDITIONS)
-    p.add_argument("--json", default=None, help="write the full result to this JSON file")
+    p.add_argument("--conditions", nargs="+", default=list(INPUT_CONDITIONS), choices=INPUT_CONDITIONS,
+                   help="the reviewer-input conditions to measure, each on every proposal: " + INPUTS_HELP)
+    add_json_argument(p, "the full result (FA/FR and counts per condition, the reviewer)")
     p.set_defaults(func=cmd_diagnose_review)
     return p
 
 
 def _make_reviewer(args) -> Reviewer | dict[str, Reviewer]:
     from pact_rl.cli import check_timeouts
+    from pact_rl.collectors.evaluate import check_reviewer_options
 
-    options = dict(args.reviewer_option or [])
+    # KEY=VALUE read against the reviewer factory's signature (pact_rl.options); the VLM's server,
+    # model and key come from their own flags here
+    try:
+        flags = ("base_url", "model", "api_key_env") if args.reviewer == "vlm" else ()
+        options = check_reviewer_options(args.reviewer, dict(args.reviewer_option or []), what="--reviewer-option",
+                                         supplied=flags)
+    except ValueError as e:
+        raise SystemExit(f"diagnose-review: bad reviewer configuration: {e}") from None
     timeout_s = check_timeouts("diagnose-review", args.deadline_s, options.pop("timeout_s", args.timeout_s))
     try:
         if args.reviewer == "learned":
@@ -428,16 +441,21 @@ def cmd_diagnose_review(args) -> int:
     finally:
         for r in {id(r): r for r in reviewers.values()}.values():
             r.close()
-    from pact_rl.cli import reviewer_label
+    from pact_rl.cli import emit_json, reviewer_label
 
     if isinstance(reviewer, dict):
         result["reviewer"] = {c: r.describe() for c, r in reviewer.items()}
         result["privileged"] = any(r.privileged for r in reviewer.values())
-        for c, r in result["reviewer"].items():
-            print(f"reviewer ({c}): {reviewer_label(r)}")
     else:
         result["reviewer"] = reviewer.describe()
         result["privileged"] = bool(reviewer.privileged)
+    if args.json is True:  # --json alone: the record on stdout instead of the table
+        emit_json(result, True)
+        return 0
+    if isinstance(reviewer, dict):
+        for c, r in result["reviewer"].items():
+            print(f"reviewer ({c}): {reviewer_label(r)}")
+    else:
         print(f"reviewer: {reviewer_label(result['reviewer'])}")
     print(f"proposals: {result['proposals']}   common valid: {result['common_valid']}   "
           f"failed prefixes: {result['failed_prefixes']}   qualified prefixes: {result['qualified_prefixes']}")
@@ -452,8 +470,5 @@ def cmd_diagnose_review(args) -> int:
         mk = "n/a" if r["mean_k"] is None else f"{r['mean_k']:.1f}"
         print(f"{c:<16} {pct(r['FA'])} {pct(r['FR'])} {mk:>7} {r['exceptions']:>10}")
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=2))
-        print(f"wrote {path}")
+        emit_json(result, args.json)
     return 0

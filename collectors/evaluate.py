@@ -32,11 +32,27 @@ for proposers without networks (the scripted one).
 when the reviewer read simulator state no deployed reviewer has (the simulator-replay reviewer,
 or any reviewer given the simulator facts): such a result is an upper bound, not a deployable one.
 
+*At the door* (before any env, episode or output folder): an ``out`` that is a file, or that
+holds an earlier run's ``eval_info.json`` without ``overwrite`` (``pact_rl.errors.OutputExistsError``);
+a ``"policy"`` checkpoint whose recorded training task is not ``task`` without
+``allow_task_mismatch`` (:class:`TaskMismatch`; a checkpoint that records none is not checked,
+and ``provenance`` says so);
+under PR with ``preflight``, a reviewer that fails one review request of blank frames
+(:class:`~pact_rl.collectors.review.PreflightError`; skipped for reviewers given the simulator
+facts, which a blank frame lacks). Each is a ``ValueError``. ``out`` is created when the episodes
+start; a run that fails before writing ``eval_info.json`` removes what it created. A PR run in
+which every review faulted still writes its results: :func:`all_reviews_faulted` says so (the CLI
+then exits 1).
+
+*Progress.* The tqdm bar counts env steps (``episodes × max_steps``; an episode that ends early
+fills in the steps it did not need) and shows the episodes done and the running success.
+
 ``eval_info.json``::
 
-    {"config": {...}, "reviewer": {"name", "class", "config", "privileged"} | None,
+    {"config": {...} (EvalConfig.to_json(); the review fields only under "pr"),
+     "reviewer": {"name", "class", "config", "privileged"} | None,
      "privileged": bool, "precision": {"bf16", "requested", "reason", "device"} | None,
-     "seeds": [...], "wall_s": ...,
+     "seeds": [...], "action_stride": int, "wall_s": ...,
      "aggregate": {"episodes", "successes", "success_rate", "wilson_95": [lo, hi],
                    "terminations": {"success", "timeout", "retry_exhausted", "exception",
                                     "diverged"},
@@ -46,46 +62,65 @@ or any reviewer given the simulator facts): such a result is an upper bound, not
                    "latency_s": {"proposal": {"n", "mean", "p50", "p90", "p99"}, "review": {...},
                                  "decision": {...}}},
      "episodes": [{"index", "seed", "episode_seed", "instruction", "success", "steps",
-                   "max_stage", "aborted", "diverged", "exception", "termination",
-                   "recording", "decisions": [Decision.to_json(), ...]}, ...]}
+                   "max_stage", "sum_reward", "max_reward", "aborted", "diverged", "exception",
+                   "termination", "recording", "decisions": [Decision.to_json(), ...]}, ...],
+     # LeRobot's evaluation summary (pact_rl.collectors.eval_info), beside ours:
+     "per_episode": [{"episode_ix", "sum_reward", "max_reward", "success", "seed"}, ...],
+     "aggregated": {"avg_sum_reward", "avg_max_reward", "pc_success", "n_episodes", "n_success",
+                    "pc_success_ci95", "eval_s", "eval_ep_s"},
+     "overall": {... "aggregated" ..., "video_paths": [], "predicted_video_paths": []},
+     "provenance": {"checkpoint": {"path", "shipped", "weights_sha256", "weight_files", "task",
+                                   "task_check"} | None,
+                    "bf16": <precision>, "git": {"commit", "dirty"} | None, "torch", "python",
+                    "cpu": {"model", "capability", "threads"}, "date" (UTC, ISO 8601)}}
+
+The aggregation and the JSON writing live in :mod:`pact_rl.collectors.eval_info` (re-exported
+here: ``summarize``, ``percentiles``, ``reviewer_record``, ``precision_record``,
+``write_json_atomic``).
 """
 
 from __future__ import annotations
 
 import collections
-import json
-import math
-import os
-import tempfile
+import contextlib
+import datetime
+import shutil
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import step_mdp
 
+from pact_rl.collectors.eval_info import (TERMINATIONS, all_reviews_faulted, checkpoint_record, config_record,
+                                          lerobot_summary, percentiles, precision_record, provenance,
+                                          reviewer_record, summarize, trained_task, write_json_atomic)
 from pact_rl.collectors.execution import make_batched_env, make_executor
 from pact_rl.collectors.planner import PROTOCOLS
-from pact_rl.collectors.proposers import PROPOSERS, make_proposer
+from pact_rl.collectors.proposers import PROPOSERS, check_proposer_options, make_proposer
+from pact_rl.collectors.review import PreflightError, preflight_reviewer
 from pact_rl.envs.base import ACTION_MODES, CAMERAS, INSTRUCTION_SETS, VARIANTS, check_choice
-from pact_rl.envs.experts.evaluate import wilson_interval
+from pact_rl.errors import OutputExistsError, UsageError
+from pact_rl.options import check_options, forwards_to
 
 __all__ = ["EvalConfig", "REVIEWERS", "register_reviewer", "make_reviewer", "evaluate",
-           "episode_seeds", "reviewer_record", "precision_record", "summarize", "percentiles", "write_json_atomic"]
-
-TERMINATIONS = ("success", "timeout", "retry_exhausted", "exception", "diverged")
+           "episode_seeds", "reviewer_record", "precision_record", "summarize", "percentiles", "write_json_atomic",
+           "all_reviews_faulted", "check_out", "check_task", "policy_checkpoint", "PreflightError",
+           "TaskMismatch", "TERMINATIONS"]
 
 
 # ------------------------------------------------------------------------------ reviewers
+# each factory declares the class its **options go to: --reviewer-option keys are checked against it
+@forwards_to("pact_rl.modules.reviewers:ReplayReviewer")
 def _replay_reviewer(**options):
     from pact_rl.modules.reviewers import ReplayReviewer
 
     return ReplayReviewer(**options)
 
 
+@forwards_to("pact_rl.modules.reviewers:VLMReviewer")
 def _vlm_reviewer(*, base_url: str | None = None, model: str | None = None,
                   api_key_env: str | None = "OPENAI_API_KEY", **options):
     from pact_rl.modules.reviewers import VLMReviewer
@@ -96,6 +131,7 @@ def _vlm_reviewer(*, base_url: str | None = None, model: str | None = None,
     return VLMReviewer(base_url, model, api_key_env=api_key_env, **options)
 
 
+@forwards_to("pact_rl.modules.learned_reviewer:LearnedReviewer")
 def _learned_reviewer(*, checkpoint: str | None = None, **options):
     from pact_rl.modules.learned_reviewer import LearnedReviewer
 
@@ -111,7 +147,9 @@ PRIVILEGED_REVIEWERS = {"replay"}
 
 def register_reviewer(name: str, factory: Callable, *, privileged: bool = False) -> None:
     """Register ``factory(**options) -> Reviewer`` under ``name``; ``privileged`` reviewers get
-    the simulator facts (``ReviewRequest.privileged``)."""
+    the simulator facts (``ReviewRequest.privileged``). Options are checked against the factory's
+    signature (:func:`check_reviewer_options`); a factory that passes ``**options`` on declares where
+    with :func:`pact_rl.options.forwards_to`, else it accepts any key (nothing to check it against)."""
     if name == "none":
         raise ValueError("reviewer name 'none' is reserved (no reviewer)")
     REVIEWERS[name] = factory
@@ -119,10 +157,21 @@ def register_reviewer(name: str, factory: Callable, *, privileged: bool = False)
         PRIVILEGED_REVIEWERS.add(name)
 
 
-def make_reviewer(name: str, **options):
+def check_reviewer_options(name: str, options: dict, *, what: str = "reviewer_options",
+                           supplied: tuple[str, ...] = ()) -> dict:
+    """``options`` of the registered reviewer ``name`` parsed and checked against its factory's
+    signature (:func:`pact_rl.options.check_options`); ``what`` starts each message
+    (``"--reviewer-option"`` on the command line); ``supplied``: keys the caller sets from its own
+    flags (refused as options)."""
     if name not in REVIEWERS:
         raise ValueError(f"reviewer must be one of {sorted(REVIEWERS) + ['none']}, got {name!r}")
-    return REVIEWERS[name](**options)
+    return check_options(REVIEWERS[name], options, what=what, name=f"{name} reviewer", supplied=supplied)
+
+
+def make_reviewer(name: str, **options):
+    """Build the registered reviewer ``name`` from ``options``, parsed and checked first
+    (:func:`check_reviewer_options`)."""
+    return REVIEWERS[name](**check_reviewer_options(name, options, what="reviewer option"))
 
 
 # ------------------------------------------------------------------------------ config
@@ -139,6 +188,15 @@ class EvalConfig:
     facts (``None``: exactly for the registered privileged reviewers, i.e. ``"replay"``, and
     reviewer objects whose ``privileged`` attribute is True). For ``"vlm"``,
     ``reviewer_options["timeout_s"]`` defaults to ``deadline_s`` and may not exceed it.
+    ``proposer_options`` and ``reviewer_options`` (of a registered reviewer) are parsed and checked
+    against the signature of the factory they go to (:mod:`pact_rl.options`: ``"bf16": "no"`` becomes
+    ``False``, an unknown key is refused naming the close matches) and kept parsed.
+
+    ``overwrite``: replace the results of an earlier run in ``out`` (default: refuse, before any
+    work, when ``<out>/eval_info.json`` exists). ``preflight`` (PR): send the reviewer one request
+    before the first episode and stop with :class:`PreflightError` when it fails. ``allow_task_mismatch``:
+    evaluate a ``"policy"`` checkpoint on a task other than the one it records (default: refuse with
+    :class:`TaskMismatch`).
     """
 
     task: str
@@ -163,6 +221,9 @@ class EvalConfig:
     deadline_s: float = 30.0
     privileged: bool | None = None
     progress: bool = True
+    overwrite: bool = False
+    preflight: bool = True
+    allow_task_mismatch: bool = False
 
     def __post_init__(self):
         from pact_rl.collectors.review import INPUT_CONDITIONS
@@ -198,12 +259,6 @@ class EvalConfig:
                              f"review; got reviewer {self.reviewer!r} (use 'none' or protocol 'pr')")
         if isinstance(self.reviewer, str) and self.reviewer not in REVIEWERS:
             raise ValueError(f"reviewer must be one of {sorted(REVIEWERS) + ['none']}, got {self.reviewer!r}")
-        timeout_s = self.reviewer_options.get("timeout_s") if isinstance(self.reviewer_options, dict) else None
-        if self.reviewer == "vlm" and timeout_s is not None and not (
-                isinstance(timeout_s, (int, float)) and not isinstance(timeout_s, bool)
-                and 0 < timeout_s <= self.deadline_s):
-            raise ValueError(f"reviewer_options.timeout_s: expected a positive number of seconds no larger "
-                             f"than deadline_s ({self.deadline_s:g}), got {timeout_s!r}")
         if isinstance(self.proposer, str) and self.proposer not in PROPOSERS:
             raise ValueError(f"proposer must be one of {sorted(PROPOSERS)}, got {self.proposer!r}")
         if not isinstance(self.proposer, (str, TensorDictModuleBase)) and not callable(self.proposer):
@@ -212,6 +267,21 @@ class EvalConfig:
         for name in ("proposer_options", "reviewer_options"):
             if not isinstance(getattr(self, name), dict):
                 raise TypeError(f"{name}: expected a dict, got {type(getattr(self, name)).__name__}")
+        # options parsed against the factory they go to (pact_rl.options): a misspelled key or a
+        # misread value fails here, and the record keeps the parsed values ("bf16": false)
+        if not isinstance(self.proposer, TensorDictModuleBase):
+            self.proposer_options = check_proposer_options(self.proposer, self.proposer_options)
+        if isinstance(self.reviewer, str):
+            self.reviewer_options = check_reviewer_options(self.reviewer, self.reviewer_options)
+        timeout_s = self.reviewer_options.get("timeout_s")
+        if self.reviewer == "vlm" and timeout_s is not None and not (
+                isinstance(timeout_s, (int, float)) and not isinstance(timeout_s, bool)
+                and 0 < timeout_s <= self.deadline_s):
+            raise ValueError(f"reviewer_options.timeout_s: expected a positive number of seconds no larger "
+                             f"than deadline_s ({self.deadline_s:g}), got {timeout_s!r}")
+        for name in ("overwrite", "preflight", "allow_task_mismatch"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name}: expected True or False, got {getattr(self, name)!r}")
 
     @property
     def env_config(self) -> dict:
@@ -235,79 +305,60 @@ def episode_seeds(seed: int, episodes: int) -> list[int]:
     return [seed + i for i in range(episodes)]
 
 
-# ------------------------------------------------------------------------------ statistics
-def percentiles(values) -> dict:
-    v = np.asarray(list(values), dtype=np.float64)
-    if v.size == 0:
-        return {"n": 0, "mean": None, "p50": None, "p90": None, "p99": None}
-    p50, p90, p99 = np.percentile(v, [50, 90, 99])
-    return {"n": int(v.size), "mean": float(v.mean()), "p50": float(p50), "p90": float(p90),
-            "p99": float(p99)}
+# ------------------------------------------------------------------------------ at the door
+class TaskMismatch(UsageError):
+    """The policy checkpoint records a training task other than the evaluated one."""
 
 
-def summarize(episodes: list[dict], *, loop_faults: int = 0) -> dict:
-    """Aggregates of per-episode records (see the module docstring)."""
-    n = len(episodes)
-    successes = sum(bool(e["success"]) for e in episodes)
-    decisions = [d for e in episodes for d in e["decisions"]]
-    attempts = [a for d in decisions for a in d.get("attempts", [])]
-    terms = collections.Counter(e["termination"] for e in episodes)
-    approved = [d["k"] for d in decisions if d["k"] > 0]
-    reviewed = [a["review_latency_s"] for a in attempts if any(s is not None for s in a["statuses"].values())
-                or a["review_latency_s"] > 0]
-    lo, hi = wilson_interval(successes, n)
-    return {
-        "episodes": n,
-        "successes": successes,
-        "success_rate": successes / n if n else 0.0,
-        "wilson_95": [lo, hi],
-        "terminations": {t: terms.get(t, 0) for t in TERMINATIONS},
-        "retry_exhausted": terms.get("retry_exhausted", 0),
-        "exception_terminations": terms.get("exception", 0),
-        "technical_faults": sum(d["faults"] for d in decisions) + loop_faults,
-        "loop_faults": loop_faults,
-        "decisions": len(decisions),
-        "mean_approved_horizon": float(np.mean(approved)) if approved else None,
-        "proposals_per_decision": float(np.mean([d["proposals"] for d in decisions])) if decisions else None,
-        "mean_steps": float(np.mean([e["steps"] for e in episodes])) if n else None,
-        "latency_s": {
-            "proposal": percentiles(a["proposal_latency_s"] for a in attempts),
-            "review": percentiles(reviewed),
-            "decision": percentiles(d["proposal_latency_s"] + d["review_latency_s"] for d in decisions),
-        },
-    }
+def check_out(out: Path, *, overwrite: bool) -> None:
+    """Refuse (``OutputExistsError``, before anything runs) an ``out`` that is a file, or that holds
+    an earlier run's ``eval_info.json`` unless ``overwrite``."""
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError("out", "a directory for eval_info.json", f"{out}, which is a file")
+    if (out / "eval_info.json").exists() and not overwrite:
+        raise OutputExistsError("out", "a folder without an earlier evaluation (--overwrite replaces it)",
+                                f"{out}, which holds eval_info.json")
 
 
-def write_json_atomic(path: Path, payload: dict) -> None:
-    """Write ``payload`` as JSON to ``path`` through a temporary file and ``os.replace``: a reader
-    sees the old file or the complete new one, never a partial one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2, default=_json_default)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _config_default(o):
-    """JSON for a reviewer configuration value: numbers and arrays as such, anything else as repr."""
-    return _json_default(o) if isinstance(o, (np.generic, np.ndarray, torch.Tensor)) else repr(o)
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, (np.ndarray, torch.Tensor)):
-        return o.tolist()
-    if isinstance(o, float) and not math.isfinite(o):
+def policy_checkpoint(proposer, proposer_options: dict) -> Path | None:
+    """The checkpoint folder of the registered ``"policy"`` proposer (``checkpoint``: a path or a
+    shipped name, as it resolves them), ``None`` for any other proposer."""
+    if proposer != "policy" or proposer_options.get("checkpoint") is None:
         return None
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+    from pact_rl import pretrained
+
+    return pretrained.resolve(proposer_options["checkpoint"]).resolve()
+
+
+def check_task(task: str, checkpoint: Path | None, *, allow: bool = False) -> str | None:
+    """The training task ``checkpoint`` records (``None`` without a checkpoint or a record); raises
+    :class:`TaskMismatch`, naming both tasks, when it differs from ``task`` unless ``allow``."""
+    recorded = None if checkpoint is None else trained_task(checkpoint)
+    if recorded is not None and recorded != task and not allow:
+        raise TaskMismatch("task", f"{recorded!r}, the task the policy {checkpoint.name} was trained on "
+                                   f"(--allow-task-mismatch evaluates it anyway)", repr(task))
+    return recorded
+
+
+@contextlib.contextmanager
+def _output_dir(out: Path | None):
+    """Create ``out`` for the run; if the run fails, remove what it created (``out`` and the parents
+    it had to make, or ``out/recordings``), never anything that existed before."""
+    if out is None:
+        yield
+        return
+    created = next((p for p in reversed((out, *out.parents)) if not p.exists()), None)
+    recordings = out / "recordings"
+    new_recordings = not recordings.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        yield
+    except BaseException:
+        if created is not None:
+            shutil.rmtree(created, ignore_errors=True)
+        elif new_recordings:
+            shutil.rmtree(recordings, ignore_errors=True)
+        raise
 
 
 # ------------------------------------------------------------------------------ episodes
@@ -320,6 +371,8 @@ class _Episode:
         self.instruction = None
         self.steps = 0
         self.max_stage = 0
+        self.sum_reward = 0.0  # the env's reward (LeRobot's per_episode sum_reward / max_reward)
+        self.max_reward = 0.0
         self.decisions: list[dict] = []
         self.recorder = recorder
         self.recording = None
@@ -338,7 +391,8 @@ class _Episode:
             termination = "timeout" if truncated else "diverged"
         return dict(index=self.index, seed=self.seed, episode_seed=self.episode_seed,
                     instruction=self.instruction, success=bool(success) and exception is None,
-                    steps=self.steps, max_stage=self.max_stage, aborted=bool(aborted),
+                    steps=self.steps, max_stage=self.max_stage, sum_reward=self.sum_reward,
+                    max_reward=self.max_reward, aborted=bool(aborted),
                     diverged=bool(diverged), exception=exception, termination=termination,
                     recording=self.recording, decisions=self.decisions)
 
@@ -385,29 +439,6 @@ def _build_reviewer(cfg: EvalConfig):
     return reviewer, facts if cfg.privileged is None else bool(cfg.privileged)
 
 
-def reviewer_record(cfg: EvalConfig, reviewer, facts: bool) -> dict | None:
-    """``eval_info.json``'s ``reviewer``: name, class, configuration (no secrets; values JSON
-    cannot hold are written as their ``repr``) and whether it is privileged (a privileged
-    reviewer class, or any reviewer given the simulator facts)."""
-    if reviewer is None:
-        return None
-    described = reviewer.describe()
-    config = described.get("config", {})
-    if not isinstance(config, dict):
-        raise TypeError(f"reviewer: {type(reviewer).__name__}.config() must return a dict, got "
-                        f"{type(config).__name__}")
-    config = json.loads(json.dumps(config, default=_config_default))
-    return {"name": cfg.reviewer if isinstance(cfg.reviewer, str) else None, "class": described["class"],
-            "config": config, "privileged": bool(described["privileged"] or facts)}
-
-
-def precision_record(proposer) -> dict | None:
-    """``eval_info.json``'s ``precision``: the proposer's ``precision`` (a
-    ``pact_rl.precision.Bf16Choice``, e.g. ``PactWAMPolicy.precision``) as a dict, or ``None``."""
-    choice = getattr(proposer, "precision", None)
-    return choice.as_dict() if callable(getattr(choice, "as_dict", None)) else None
-
-
 def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
     """Evaluate one protocol on ``episodes`` fixed-seed episodes; returns the ``eval_info`` dict
     (also written to ``<out>/eval_info.json`` when ``out`` is set).
@@ -418,29 +449,39 @@ def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
     ``seed``, ``workers``, ``out``, ``record`` (one rerun ``.rrd`` per episode under
     ``<out>/recordings/``), ``max_steps``, env options (``variant``, ``cameras``, ``image_size``,
     ``action_mode``, ``instructions``), PR options (``inputs``, ``max_resamples``,
-    ``deadline_s``, ``privileged``) and ``progress`` (a tqdm bar).
+    ``deadline_s``, ``privileged``, ``preflight``), ``progress`` (a tqdm bar), ``overwrite`` and
+    ``allow_task_mismatch`` (the module docstring's *At the door*).
 
     Examples:
-        >>> info = evaluate(task="transfer_cube", protocol="fixed12", episodes=4, workers=2,
-        ...                 proposer_options={"noise": 0.02}, out="runs/eval")
-        >>> info["seeds"], sorted(info["episodes"][0])[:4]
-        ([0, 1, 2, 3], ['aborted', 'decisions', 'diverged', 'episode_seed'])
+        >>> info = evaluate(task="transfer_cube", protocol="fixed12", episodes=2, max_steps=24,
+        ...                 image_size=48, proposer_options={"noise": 0.02}, out="runs/eval")
+        >>> info["seeds"], sorted(info["episodes"][0])[:4]   # 24 steps: 2 decisions of 12 per episode
+        ([0, 1], ['aborted', 'decisions', 'diverged', 'episode_seed'])
     """
     if config is None:
         config = EvalConfig(**kwargs)
     elif kwargs:
         raise TypeError("evaluate: pass an EvalConfig or keyword arguments, not both")
     cfg = config
+    started = datetime.datetime.now(datetime.timezone.utc)
     if cfg.record and cfg.out is None:
         raise ValueError("record: recordings are written under out; got record=True with out=None")
     out = None if cfg.out is None else Path(cfg.out)
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-    proposer = _build_proposer(cfg)
+        check_out(out, overwrite=cfg.overwrite)
+    checkpoint = policy_checkpoint(cfg.proposer, cfg.proposer_options)
+    check_task(cfg.task, checkpoint, allow=cfg.allow_task_mismatch)
     reviewer, facts = _build_reviewer(cfg)
+    proposer = None
     try:
         record = reviewer_record(cfg, reviewer, facts)  # before any episode: a bad reviewer fails here
-        return _run(cfg, proposer, reviewer, facts, record, out)
+        if reviewer is not None and cfg.preflight and not facts:  # a blank frame has no simulator facts
+            preflight_reviewer(reviewer, cameras=cfg.cameras, image_size=cfg.image_size, inputs=cfg.inputs,
+                               instruction=cfg.task.replace("_", " "), deadline_s=cfg.deadline_s)
+        proposer = _build_proposer(cfg)
+        with _output_dir(out):
+            return _run(cfg, proposer, reviewer, facts, record, out,
+                        checkpoint=checkpoint_record(checkpoint, task=cfg.task), started=started)
     finally:  # close what was built here; objects passed in belong to the caller
         if reviewer is not None and isinstance(cfg.reviewer, str):
             reviewer.close()
@@ -449,7 +490,8 @@ def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
             close()
 
 
-def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | None, out: Path | None) -> dict:
+def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | None, out: Path | None, *,
+         checkpoint: dict | None, started: datetime.datetime) -> dict:
     from tqdm import tqdm
 
     action_dim = 14 if cfg.action_mode == "joint" else 16
@@ -476,7 +518,11 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
     results: dict[int, dict] = {}
     loop_faults = 0
     t_start = time.perf_counter()
-    bar = tqdm(total=cfg.episodes, desc=f"{cfg.task}/{cfg.protocol}", unit="ep", disable=not cfg.progress)
+    # the bar counts env steps (an episode that ends early fills in its remaining steps), so it moves
+    # between episodes too; its postfix is the running success
+    bar = tqdm(total=cfg.episodes * cfg.max_steps, desc=f"{cfg.task}/{cfg.protocol}", unit="step",
+               disable=not cfg.progress)
+    bar.set_postfix_str(f"episodes 0/{cfg.episodes}", refresh=False)
 
     def start(w: int) -> dict:
         if queue:
@@ -502,9 +548,9 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
             ep.recorder.write_rrd(path)
         results[ep.index] = ep.finish(**kw)
         running[w] = None
-        bar.update(1)
+        bar.update(max(cfg.max_steps - ep.steps, 0))
         done = [r["success"] for r in results.values()]
-        bar.set_postfix(success=f"{sum(done)}/{len(done)}")
+        bar.set_postfix_str(f"episodes {len(done)}/{cfg.episodes}, success {sum(done)}/{len(done)}")
 
     def observe(w: int, row, *, initial: bool) -> None:
         ep = running[w]
@@ -580,6 +626,10 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
                     if ep.recorder is not None:
                         ep.recorder.add_action(ep.steps, td["action"][w].numpy())
                     ep.steps += 1
+                    reward = float(row["reward"].item())
+                    ep.sum_reward += reward
+                    ep.max_reward = max(ep.max_reward, reward)
+                    bar.update(1)
                     observe(w, row, initial=False)
                 if ep.recorder is not None:
                     ep.recorder.add_flags(ep.steps, bool(row["success"].item()), aborted)
@@ -605,10 +655,14 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
         planner.close()
 
     episodes = [results[i] for i in range(cfg.episodes)]
-    info = {"config": cfg.to_json(), "reviewer": record,
-            "privileged": bool(record is not None and record["privileged"]), "precision": precision_record(proposer),
-            "seeds": seeds, "action_stride": planner.action_stride, "wall_s": time.perf_counter() - t_start,
-            "aggregate": summarize(episodes, loop_faults=loop_faults), "episodes": episodes}
+    wall_s = time.perf_counter() - t_start
+    precision = precision_record(proposer)
+    info = {"config": config_record(cfg.to_json()), "reviewer": record,
+            "privileged": bool(record is not None and record["privileged"]), "precision": precision,
+            "seeds": seeds, "action_stride": planner.action_stride, "wall_s": wall_s,
+            "aggregate": summarize(episodes, loop_faults=loop_faults), "episodes": episodes,
+            **lerobot_summary(episodes, eval_s=wall_s),
+            "provenance": provenance(checkpoint=checkpoint, precision=precision, started=started)}
     if out is not None:
         write_json_atomic(out / "eval_info.json", info)
     return info

@@ -140,9 +140,13 @@ def make_executor(proposer, protocol: str, *, action_dim: int, reviewer=None, ca
         the executor; its planner (with the decision ``log``) is ``executor.actor``.
 
     Examples:
-        >>> ex = make_executor(proposer, "fixed6", action_dim=14)
-        >>> env = make_batched_env("transfer_cube", 2, cameras=("top",), image_size=48)
-        >>> td = env.rollout(48, ex)   # 8 proposer calls per env
+        >>> from pact_rl import pretrained
+        >>> policy = pretrained.load("tiny-transfer-cube")      # action_stride S = 4
+        >>> ex = make_executor(policy, "fixed6", action_dim=14)  # replans every 6 policy steps = 24 env steps
+        >>> env = make_batched_env("transfer_cube", 1, cameras=("top",), history=policy.history_spec)
+        >>> td = env.rollout(25, ex)                             # the env needs the policy's history and stride
+        >>> td["pr", "decision"][0, :, 0].unique().tolist(), td["vla_action", "env_chunk"].shape
+        ([1, 2], torch.Size([1, 25, 64, 14]))
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {list(PROTOCOLS)}, got {protocol!r}")

@@ -151,7 +151,8 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
                       episodes: int = 10, seed: int = 0, per_episode: int = 1, workers: int = 1,
                       max_steps: int = 400, variant: str = "clean", cameras=("top",), image_size: int = 96,
                       action_mode: str = "joint", instructions: str = "train", labeller=None,
-                      progress: bool = True, command: list[str] | None = None) -> dict:
+                      progress: bool = True, command: list[str] | None = None,
+                      allow_task_mismatch: bool = False) -> dict:
     """Run ``episodes`` w/o-PR episodes (env seeds ``seed .. seed + episodes - 1``) and keep
     ``per_episode`` random valid decisions of each (0: all), labelled and saved under ``out``.
 
@@ -162,12 +163,14 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
             ``{"checkpoint": "tiny-transfer-cube"}``; the policy's ``bf16`` defaults to ``"auto"``).
         labeller: the prefix labeller (default a fresh ``ReplayReviewer()``).
         command: the command line, recorded in ``harvest.json``.
+        allow_task_mismatch: harvest a ``"policy"`` checkpoint on a task other than the one it
+            records (default: refused, as :func:`pact_rl.collectors.evaluate.evaluate` refuses it).
 
     Returns:
         the ``harvest.json`` record (``proposals``, ``labels`` = ``{h: {"A", "R", "U"}}``, ...).
     """
     from pact_rl.collectors.diagnostics import save_proposal
-    from pact_rl.collectors.evaluate import EvalConfig, evaluate, write_json_atomic
+    from pact_rl.collectors.evaluate import EvalConfig, check_task, evaluate, policy_checkpoint, write_json_atomic
     from pact_rl.collectors.proposers import make_proposer
     from pact_rl.collectors.review import CHECKPOINTS
     from pact_rl.modules.reviewers import ReplayReviewer
@@ -182,8 +185,13 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
     env_config = dict(task=task, variant=variant, cameras=cameras, image_size=image_size,
                       action_mode=action_mode, instructions=instructions, max_steps=max_steps)
     # validate everything (task, seeds, workers, ...) before any model is loaded
-    EvalConfig(protocol="full", proposer=proposer if isinstance(proposer, str) else "scripted",
-               episodes=episodes, seed=seed, workers=workers, progress=False, **env_config)
+    by_name = isinstance(proposer, str)
+    cfg = EvalConfig(protocol="full", proposer=proposer if by_name else "scripted",
+                     proposer_options=proposer_options if by_name else {},
+                     episodes=episodes, seed=seed, workers=workers, progress=False, **env_config)
+    if by_name:  # parsed against the proposer's factory (pact_rl.options): harvest.json keeps "bf16": false
+        proposer_options = cfg.proposer_options
+    check_task(task, policy_checkpoint(proposer, proposer_options), allow=allow_task_mismatch)
     inner = proposer if isinstance(proposer, TensorDictModuleBase) else \
         make_proposer(proposer, **env_config, seed=seed, **proposer_options)
     staging = out / "_staging"
@@ -193,7 +201,8 @@ def harvest_proposals(*, out, task: str = "transfer_cube", proposer="policy", pr
     t0 = time.perf_counter()
     try:
         info = evaluate(EvalConfig(protocol="full", proposer=wrapper, episodes=episodes, seed=seed,
-                                   workers=workers, out=str(out / "full"), progress=progress, **env_config))
+                                   workers=workers, out=str(out / "full"), progress=progress, overwrite=True,
+                                   **env_config))  # no proposals here (checked above): full/ is a leftover
     finally:
         if not isinstance(proposer, TensorDictModuleBase):
             close = getattr(inner, "close", None)
@@ -296,12 +305,19 @@ def add_harvest_parser(sub):
     from pact_rl.cli import _env_args, _option, run_args
     from pact_rl.collectors.proposers import PROPOSERS
 
-    p = sub.add_parser("harvest-proposals", help="run w/o-PR episodes and save random decisions with decoded "
-                                                 "previews and replay labels (the review diagnostic set)")
+    from pact_rl.cli import HARVEST_HELP
+
+    p = sub.add_parser("harvest-proposals", help=HARVEST_HELP,
+                       description=f"{HARVEST_HELP[0].upper()}{HARVEST_HELP[1:]}: every chunk executed in full "
+                                   f"(w/o PR); each kept decision saved as proposal_*.npz, labelled by simulator "
+                                   f"replay (what pact-rl diagnose-review and recipes/train_reviewer.py read).")
     _env_args(p, cameras=False)
-    p.add_argument("--proposer", default="policy", choices=sorted(PROPOSERS))
+    p.add_argument("--proposer", default="policy", choices=sorted(PROPOSERS),
+                   help="a registered proposer: policy (a trained PACT-WAM: --proposer-option checkpoint=...), "
+                        "scripted (the expert plus noise), or one added with register_proposer")
     p.add_argument("--proposer-option", type=_option, action="append", metavar="KEY=VALUE",
-                   help="proposer factory argument (JSON value), repeatable; policy: checkpoint=PATH or a "
+                   help="proposer factory argument, read as its parameter's type (bools: true/false/yes/no/"
+                        "1/0), repeatable; an unknown key is refused; policy: checkpoint=PATH or a "
                         "shipped name; bf16=auto (default: bf16 only where the CPU computes it natively), "
                         "true or false")
     run_args(p, max_steps=400)
@@ -313,9 +329,12 @@ def add_harvest_parser(sub):
 
 
 def cmd_harvest(args) -> int:
+    from pact_rl.collectors.proposers import check_proposer_options
+
     try:
+        options = check_proposer_options(args.proposer, dict(args.proposer_option or []), what="--proposer-option")
         rec = harvest_proposals(out=args.out, task=args.task, proposer=args.proposer,
-                                proposer_options=dict(args.proposer_option or []), episodes=args.episodes,
+                                proposer_options=options, episodes=args.episodes,
                                 seed=args.seed, per_episode=args.per_episode, workers=args.workers,
                                 max_steps=args.max_steps, variant=args.variant, cameras=tuple(args.cameras),
                                 image_size=args.image_size, action_mode=args.action_mode,

@@ -1,7 +1,7 @@
 """Planners: one decision per call — propose, (review, resample), and write the chunk to execute.
 
-:class:`ProposalReviewPlanner` implements the execution rule of Proposal Review (paper §III-D,
-DESIGN §4): a proposal is reviewed by :func:`pact_rl.collectors.review.review_proposal`; k > 0
+:class:`ProposalReviewPlanner` implements the execution rule of Proposal Review (paper §III-D):
+a proposal is reviewed by :func:`pact_rl.collectors.review.review_proposal`; k > 0
 approves its first k actions; k = 0 — a valid veto, or a technical fault that withholds execution
 — triggers a joint resample with the same context and solver settings (the proposer is called
 again on the same observation, with ``ATTEMPT_KEY`` incremented), at most ``max_resamples`` (3)
@@ -40,15 +40,13 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from pact_rl.collectors.controller import CHECKPOINTS
+from pact_rl.collectors.controller import CHECKPOINTS, PROTOCOL_HORIZON, PROTOCOLS
 from pact_rl.collectors.proposers import ATTEMPT_KEY, CHUNK_KEY, HORIZON, forecast_key
 from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
 
 __all__ = ["PROTOCOLS", "PROTOCOL_HORIZON", "CHUNK_KEYS", "ENV_CHUNK_KEY", "STATUS_CODES", "Attempt", "Decision",
            "DecisionLog", "FixedHorizonPlanner", "ProposalReviewPlanner"]
 
-PROTOCOL_HORIZON = {"full": 16, "fixed12": 12, "fixed6": 6}
-PROTOCOLS = ("pr", *PROTOCOL_HORIZON)
 STATUS_CODES = {None: 0, "A": 1, "R": 2, "U": 3}
 
 # the env-rate commands the executor caches and emits one per env step as "action" (the proposer's

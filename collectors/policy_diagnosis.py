@@ -1,4 +1,4 @@
-"""The measures of ``pact-rl diagnose-policy`` (``recipes/diagnose_policy.py``, issue 18 §3): a
+"""The measures of ``pact-rl diagnose-policy`` (``recipes/diagnose_policy.py``): a
 policy's chunks against the scripted expert's commands along the expert's path, and a closed-loop
 trace against the expert's (waypoints, stalls, stage drops). Pure functions of arrays; the recipe
 runs the episodes and states the conventions in its docstring.

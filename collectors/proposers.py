@@ -30,12 +30,15 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from pact_rl.envs.base import ACTION_MODES, CAMERAS, VARIANTS, check_choice
+from pact_rl.options import check_options, forwards_to
 
 __all__ = ["CHUNK_KEY", "ATTEMPT_KEY", "forecast_key", "ScriptedNoisyProposer", "PROPOSERS",
            "register_proposer", "make_proposer"]
 
 CHUNK_KEY = ("vla_action", "chunk")
 ATTEMPT_KEY = ("pr", "attempt")
+# what evaluate passes every proposer factory besides seed and the proposer's own options
+ENV_CONFIG_KEYS = ("task", "variant", "cameras", "image_size", "action_mode", "instructions", "max_steps")
 HORIZON = 16
 
 
@@ -263,8 +266,13 @@ def register_proposer(name: str, factory: ProposerFactory | str | None = None):
     """Register ``factory(**env_config, seed=..., **options) -> proposer`` under ``name`` (usable
     as a decorator), or a ``"module:attr"`` path to it. ``env_config`` is what
     :func:`pact_rl.collectors.evaluate.evaluate` passes to every proposer: ``task, variant,
-    cameras, image_size, action_mode, instructions, max_steps``; ``seed`` is the evaluation seed;
-    ``options`` are the proposer's own (``noise``, a ``checkpoint`` path, ...)."""
+    cameras, image_size, action_mode, instructions, max_steps`` (``ENV_CONFIG_KEYS``); ``seed`` is
+    the evaluation seed; ``options`` are the proposer's own (``noise``, a ``checkpoint`` path, ...).
+
+    Options are parsed and checked against the factory's signature (:func:`check_proposer_options`,
+    :mod:`pact_rl.options`): annotate its parameters; a factory that passes ``**kwargs`` on declares
+    where with :func:`pact_rl.options.forwards_to`, and one with ``**kwargs`` and no declared target
+    accepts any key (nothing to check it against)."""
 
     def add(f):
         if name in PROPOSERS and PROPOSERS[name] is not f:
@@ -275,8 +283,8 @@ def register_proposer(name: str, factory: ProposerFactory | str | None = None):
     return add if factory is None else add(factory)
 
 
-def make_proposer(name: str, **kwargs) -> TensorDictModuleBase:
-    """Build the registered proposer ``name``."""
+def proposer_factory(name: str) -> ProposerFactory:
+    """The factory registered as ``name`` (a ``"module:attr"`` path is imported now)."""
     if name not in PROPOSERS:
         raise ValueError(f"proposer must be one of {sorted(PROPOSERS)}, got {name!r}")
     factory = PROPOSERS[name]
@@ -285,7 +293,27 @@ def make_proposer(name: str, **kwargs) -> TensorDictModuleBase:
 
         module, _, attr = factory.partition(":")
         factory = getattr(importlib.import_module(module), attr)
-    return factory(**kwargs)
+    return factory
+
+
+def check_proposer_options(proposer: str | ProposerFactory, options: dict, *,
+                           what: str = "proposer_options") -> dict:
+    """``options`` of ``proposer`` (a registered name or a factory) parsed and checked against its
+    factory's signature (:func:`pact_rl.options.check_options`): the env configuration
+    (``ENV_CONFIG_KEYS``) is the run's, not an option; ``seed`` defaults to the run's seed.
+    ``what`` starts each message (``"--proposer-option"`` on the command line)."""
+    factory = proposer_factory(proposer) if isinstance(proposer, str) else proposer
+    name = f"{proposer} proposer" if isinstance(proposer, str) else \
+        f"proposer {getattr(proposer, '__name__', type(proposer).__name__)}"
+    return check_options(factory, options, what=what, name=name, supplied=ENV_CONFIG_KEYS, defaults=("seed",))
+
+
+def make_proposer(name: str, **kwargs) -> TensorDictModuleBase:
+    """Build the registered proposer ``name`` from ``kwargs`` (env configuration, seed and its own
+    options), parsed and checked against its factory's signature first (:mod:`pact_rl.options`):
+    ``make_proposer("policy", ..., stpes=2)`` is refused naming ``steps``."""
+    factory = proposer_factory(name)
+    return factory(**check_options(factory, kwargs, what="proposer option", name=f"{name} proposer"))
 
 
 # the trained world model (pact_rl.modules.actor.PactWAMPolicy), options: checkpoint, steps, bf16
@@ -293,6 +321,7 @@ register_proposer("policy", "pact_rl.modules.actor:policy_proposer")
 
 
 @register_proposer("scripted")
+@forwards_to(ScriptedNoisyProposer)
 def scripted_proposer(task: str, **kwargs) -> ScriptedNoisyProposer:
     """``ScriptedNoisyProposer(task, **kwargs)`` (options: ``noise, bad_prob, bad_scale, seed``)."""
     return ScriptedNoisyProposer(task, **kwargs)

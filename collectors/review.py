@@ -27,6 +27,11 @@ its deadline) gets its :class:`CancelToken` cancelled: a reviewer that can abort
 cannot be interrupted keeps its thread until it returns, but nothing waits for it: the next
 proposal's requests start at once all the same.
 
+*Preflight.* :func:`preflight_reviewer` sends one request (h = 4, blank frames) through the same
+path before an evaluation's first episode, so that a reviewer that cannot answer (a server that
+refuses connections, a wrong model name, an answer that does not parse) stops the run at once with
+:class:`PreflightError` instead of faulting every review of every episode.
+
 Image layout (owned here): every frame is uint8 ``[3, H, W]`` (C×H×W, as the TorchRL env writes
 it); camera order is the dict order and stays fixed across requests.
 """
@@ -49,12 +54,14 @@ __all__ = [
     "CancelToken",
     "FAULT_KINDS",
     "INPUT_CONDITIONS",
+    "PreflightError",
     "ProposalReview",
     "ReviewAnswer",
     "ReviewFault",
     "ReviewRequest",
     "Reviewer",
     "build_requests",
+    "preflight_reviewer",
     "review_proposal",
 ]
 
@@ -280,3 +287,44 @@ def review_proposal(reviewer: Reviewer, *, instruction: str, current: dict[str, 
         k = select_prefix(statuses, blocked)
     return ProposalReview(k=k, statuses=statuses, blocked=blocked, reasons=reasons, exception=first_fault,
                           cancelled=tuple(cancelled), latency_s=latency, faults=faults)
+
+
+class PreflightError(ValueError):
+    """The reviewer failed the one request :func:`preflight_reviewer` sent before the first episode
+    (a ``ValueError``: the run cannot work as configured; the message names the reviewer, its URL
+    where it has one, and the reason)."""
+
+
+def preflight_reviewer(reviewer: Reviewer, *, cameras, image_size: int, instruction: str = "preflight",
+                       inputs: str = "previews", deadline_s: float = 30.0) -> ReviewAnswer:
+    """Send ``reviewer`` one review request — the h = 4 request of a proposal whose current frame and
+    previews are blank (black) ``image_size`` px frames of ``cameras`` — on its own thread, through
+    the path real reviews take (the same fault rules), and wait at most ``deadline_s``.
+
+    Returns the answer (any valid status: a blank scene may well be rejected). Raises
+    :class:`PreflightError` on a fault (timeout, transport error, invalid answer): one line naming
+    the reviewer, its URL where its ``config()`` has one, and the reason. Reviewers that need the
+    simulator facts (privileged ones) cannot be asked about a blank frame; do not call it for them.
+    """
+    if isinstance(deadline_s, bool) or not isinstance(deadline_s, (int, float)) or not deadline_s > 0:
+        raise ValueError(f"deadline_s: expected a positive number of seconds, got {deadline_s!r}")
+    if not isinstance(reviewer, Reviewer):
+        raise TypeError(f"reviewer: expected a pact_rl.collectors.review.Reviewer, got {type(reviewer).__name__}")
+    blank = np.zeros((3, int(image_size), int(image_size)), np.uint8)
+    cams = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+    request = build_requests(instruction=instruction, current={c: blank for c in cams},
+                             previews={c: np.zeros((N_FRAMES, *blank.shape), np.uint8) for c in cams},
+                             inputs=inputs)[CHECKPOINTS[0]]
+    call = _Request(reviewer, request, float(deadline_s), time.monotonic())
+    try:
+        return call.future.result(timeout=float(deadline_s))
+    except cf.TimeoutError:
+        call.token.cancel("preflight deadline")
+        reason = f"timeout: no answer within {deadline_s:g} s"
+    except ReviewFault as e:
+        reason = str(e)
+    config = reviewer.config() if callable(getattr(reviewer, "config", None)) else {}
+    url = config.get("url") if isinstance(config, dict) else None
+    where = f" at {url}" if url and url not in reason else ""  # named once
+    raise PreflightError(f"reviewer {type(reviewer).__name__}{where} failed the preflight request sent before "
+                         f"the first episode: {reason} (preflight=False / --no-preflight skips this check)")

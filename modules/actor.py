@@ -15,17 +15,21 @@
 The policy's time step. ``action_stride`` S (``policy.json``, set by ``recipes/train_wam.py``'s
 ``model.action_stride``) is the number of env steps per policy step: the history holds every S-th
 frame, and the chunk's 16 commands are S env steps apart, so a full chunk spans 16·S env steps.
-``("vla_action", "chunk")`` stays the policy's 16 commands; ``pact_rl.collectors`` expands them to
-env-rate commands (``pact_rl.envs.commands.expand_commands``) and counts Proposal Review's k and
-the fixed protocols in policy steps.
+``("vla_action", "chunk")`` stays the policy's 16 commands; :meth:`PactWAMPolicy.env_actor` and
+``pact_rl.collectors`` expand them to env-rate commands (``pact_rl.envs.commands.expand_commands``)
+and count Proposal Review's k and the fixed protocols in policy steps. A plain
+``MultiStepActorWrapper(policy, n_steps=16)`` would play the 16 commands one per env step, S
+times too fast: use ``policy.env_actor()``.
 
 The history comes from the env: :func:`history_transform` is a TorchRL transform (an unsqueeze and
 :class:`StridedCatFrames`, TorchRL's ``CatFrames`` with ``padding="same"`` that keeps every S-th
 frame) that holds the last ``N`` policy-step frames of every camera under ``("history", "image",
 cam)`` and repeats the earliest frame at episode start, as the training windows do
-(``pact_rl.data.windows``). Executing chunks is the job of ``torchrl.modules.MultiStepActorWrapper``
-(fixed horizons) or ``pact_rl.collectors`` (Proposal Review); the actor is called once per
-decision.
+(``pact_rl.data.windows``). Executing chunks is the job of ``policy.env_actor(protocol)`` (a
+``torchrl.modules.MultiStepActorWrapper`` over the env-rate commands: Full and the fixed
+prefixes, in any TorchRL loop, on an env with ``policy.env_transform()``) or of
+``pact_rl.collectors`` (every protocol, Proposal Review included, with a decision log); the
+actor is called once per decision.
 
 Checkpoints (written by ``recipes/train_wam.py``, read by :func:`load_policy`) are directories::
 
@@ -44,23 +48,30 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Annotated, Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
-from torchrl.envs import CatFrames, Compose, UnsqueezeTransform
+from torchrl.envs import CatFrames, Compose, InitTracker, UnsqueezeTransform
+from torchrl.modules import MultiStepActorWrapper
 
 from pact_rl.data.normalizers import Normalizer
+from pact_rl.envs.commands import ENV_CHUNK_KEY, EnvRateCommands, LastCommand, initial_command_key
 from pact_rl.modules.codec import CodecDecoder, TiTokVAE, codec_fingerprint, load_codec
 from pact_rl.modules.flow import JointFlowSampler, load_flow
 from pact_rl.modules.history import HistoryEncoder, load_history_encoder
-from pact_rl.precision import Bf16Choice, resolve_bf16
+from pact_rl.options import Option
+from pact_rl.precision import Bf16Choice, bf16_setting, resolve_bf16
 
 __all__ = ["PactWAMPolicy", "StridedCatFrames", "history_transform", "save_policy", "load_policy",
            "policy_proposer", "POLICY_FORMAT", "check_stride"]
 
 POLICY_FORMAT = "pact_rl.policy/1"
+# policy steps executed per chunk by the protocols env_actor runs (pact_rl.collectors' PROTOCOL_HORIZON:
+# this package cannot import it, tests/modules/test_actor.py checks the two agree)
+FIXED_PREFIX = {"full": 16, "fixed12": 12, "fixed6": 6}
+ACTION_MODE_OF_DIM = {14: "joint", 16: "ee"}
 
 
 def check_stride(value, name: str = "action_stride") -> int:
@@ -248,6 +259,62 @@ class PactWAMPolicy(TensorDictSequential):
         """The env transform this policy reads its history from."""
         return history_transform(self.cameras, self.num_frames, stride=self.action_stride)
 
+    def env_transform(self) -> Compose:
+        """What :meth:`env_actor` needs on the env: ``InitTracker()`` (``"is_init"``, when to plan),
+        :class:`~pact_rl.envs.commands.LastCommand` (``("observation", "last_command")``, where the
+        interpolation starts; the start pose at reset) and :meth:`history_transform`.
+
+        Put it on the batched env, ``TransformedEnv(SerialEnv(n, make), policy.env_transform())``
+        (``ParallelEnv`` alike): the actor's cache then stays in the rollout's TensorDict."""
+        if self.action_dim not in ACTION_MODE_OF_DIM:
+            raise ValueError(f"action_dim: env_transform knows the env actions {ACTION_MODE_OF_DIM} (dim: mode), "
+                             f"the policy outputs {self.action_dim}-D actions")
+        mode = ACTION_MODE_OF_DIM[self.action_dim]
+        return Compose(InitTracker(), LastCommand(self.action_dim, init_key=initial_command_key(mode)),
+                       *self.history_transform().transforms)
+
+    def env_actor(self, protocol: str = "full") -> MultiStepActorWrapper:
+        """This policy as a TorchRL actor that emits one env-rate command per env step.
+
+        ``MultiStepActorWrapper(TensorDictSequential(policy, EnvRateCommands(S)), n_steps=16·S,
+        replan_interval=h·S, chunk_keys=[("vla_action", "env_chunk")], action_keys=["action"])``:
+        at each decision the policy's 16 commands are expanded to 16·S env commands, linearly from
+        the last executed command (:func:`pact_rl.envs.commands.expand_commands`, what
+        ``pact_rl.collectors``' executors run), and ``"action"`` is the current step's.
+
+        Args:
+            protocol: ``"full"`` (all 16 policy steps of a chunk, then replan), ``"fixed12"`` or
+                ``"fixed6"`` (replan after 12 or 6 policy steps). Proposal Review needs a reviewer:
+                ``pact_rl.collectors.make_executor(policy, "pr", reviewer=..., action_dim=...)``.
+
+        The env needs :meth:`env_transform` and a batch dimension (``SerialEnv(1, ...)`` for one
+        env). Keys: reads the policy's in_keys, ``("observation", "last_command")`` and
+        ``"is_init"``; writes ``"action"`` ``[B, d_a]``, the cache ``("vla_action", "env_chunk")``
+        ``[B, 16·S, d_a]`` (with the decision's ``("vla_action", "chunk")``) and ``"counter"``.
+
+        Examples:
+            >>> from torchrl.envs import SerialEnv, TransformedEnv
+            >>> from pact_rl.envs import make_env
+            >>> policy = load_policy("tiny-transfer-cube")
+            >>> env = TransformedEnv(SerialEnv(1, lambda: make_env("transfer_cube", cameras=("top",))),
+            ...                      policy.env_transform())
+            >>> td = env.rollout(3, policy.env_actor("full"))   # one decision: 16 commands, 64 env steps
+            >>> td["action"].shape, td["vla_action", "env_chunk"].shape
+            (torch.Size([1, 3, 14]), torch.Size([1, 3, 64, 14]))
+        """
+        if protocol not in FIXED_PREFIX:
+            hint = (" (Proposal Review needs a reviewer: pact_rl.collectors.make_executor(policy, 'pr', "
+                    "reviewer=..., action_dim=...))" if protocol == "pr" else "")
+            raise ValueError(f"protocol: expected one of {list(FIXED_PREFIX)}, got {protocol!r}{hint}")
+        prefix = FIXED_PREFIX[protocol]
+        if prefix > self.horizon:
+            raise ValueError(f"protocol: {protocol!r} executes {prefix} policy steps, the policy's chunk holds "
+                             f"{self.horizon}")
+        stride = self.action_stride
+        return MultiStepActorWrapper(TensorDictSequential(self, EnvRateCommands(stride)), self.horizon * stride,
+                                     replan_interval=prefix * stride, chunk_keys=[ENV_CHUNK_KEY],
+                                     action_keys=["action"])
+
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
         device = next(self.parameters()).device.type
@@ -293,12 +360,30 @@ def save_policy(path: str | os.PathLike, *, history_encoder: HistoryEncoder, flo
 def load_policy(path: str | os.PathLike, *, steps: int = 10, bf16: bool | str | None | Bf16Choice = False,
                 generator: torch.Generator | None = None, map_location: str | torch.device = "cpu",
                 reuse_context_kv: bool = True) -> PactWAMPolicy:
-    """A :class:`PactWAMPolicy` from a checkpoint directory written by ``recipes/train_wam.py``.
+    """A :class:`PactWAMPolicy` from a checkpoint directory written by ``recipes/train_wam.py``, a
+    shipped checkpoint's name (``pact_rl.pretrained.list()``) or its folder.
 
-    Checks that the codec in the checkpoint is the one the flow was trained on (its fingerprint in
-    ``policy.json``). ``bf16``: ``False`` (fp32, the default), ``True``, or ``"auto"`` (bf16 where
-    ``map_location`` computes it natively, ``pact_rl.precision.resolve_bf16``)."""
-    root = Path(path)
+    An existing path wins over a name; anything else raises
+    :class:`pact_rl.pretrained.CheckpointNotFound` (a ``FileNotFoundError``) listing the shipped
+    names. Shipped folders load through :func:`pact_rl.pretrained.load` (which checks their files and
+    fingerprints); a ``train_wam`` checkpoint is checked for the codec the flow was trained on (its
+    fingerprint in ``policy.json``). ``bf16``: ``False`` (fp32, the default), ``True``, or ``"auto"``
+    (bf16 where ``map_location`` computes it natively, ``pact_rl.precision.resolve_bf16``).
+
+    Examples:
+        >>> policy = load_policy("tiny-transfer-cube")
+        >>> policy.action_stride, policy.cameras, policy.action_dim
+        (4, ('top',), 14)
+    """
+    from pact_rl import pretrained
+
+    try:
+        root = pretrained.resolve(path)
+    except pretrained.CheckpointNotFound as e:
+        raise pretrained.CheckpointNotFound(f"load_policy: {e}") from None
+    if pretrained.is_shipped(root):
+        return pretrained.load(root, steps=steps, bf16=bf16, generator=generator, map_location=map_location,
+                               reuse_context_kv=reuse_context_kv)
     meta_path = root / "policy.json"
     if not meta_path.is_file():
         raise FileNotFoundError(f"load_policy: {meta_path} not found; expected a checkpoint directory "
@@ -334,10 +419,14 @@ def assemble_policy(meta: dict, encoder: HistoryEncoder, flow, codec: TiTokVAE |
     return policy.to(map_location).eval()
 
 
-def policy_proposer(task: str, *, checkpoint: str, cameras=("top",), image_size: int = 96, action_mode: str = "joint",
-                    seed: int = 0, steps: int = 10, bf16: bool | str | None = "auto", **_env_config) -> PactWAMPolicy:
+def policy_proposer(task: str, *, checkpoint: Annotated[str, Option(example="tiny-transfer-cube")],
+                    cameras=("top",), image_size: int = 96, action_mode: str = "joint", seed: int = 0,
+                    steps: int = 10, bf16: Annotated[bool | str | None, Option(parse=bf16_setting)] = "auto",
+                    variant: str = "clean", instructions: str = "train", max_steps: int | None = None) -> PactWAMPolicy:
     """Proposer factory of a trained policy for ``pact_rl.collectors.evaluate`` (registered there as
-    ``"policy"``; options ``checkpoint``, ``steps``, ``bf16``).
+    ``"policy"``; options ``checkpoint``, ``steps``, ``bf16``; ``variant``, ``instructions`` and
+    ``max_steps`` are the env configuration every proposer is given, unused here). Its signature is
+    what ``--proposer-option`` is checked against (:mod:`pact_rl.options`).
 
     ``bf16``: ``"auto"`` (the default: bf16 autocast only where the CPU or GPU computes it
     natively), ``"true"`` / ``"false"`` (or JSON ``true`` / ``false``) force it; the choice and why

@@ -144,7 +144,7 @@ class FlowConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> "FlowConfig":
-        # CPU preset, chosen with DESIGN §7's budget table (4 layers x width 256, batch 32, bf16):
+        # CPU preset, chosen from a measured CPU budget (4 layers x width 256, batch 32, bf16):
         # T=16 and K=32 keep the paper's horizon and latent count (the codec's tiny preset also
         # has K=32), so pairs and previews mean the same as in the paper; one view keeps L = 16*33 =
         # 528 positions at ~2 s per training step, where three views (L = 1,552) cost ~11 s.

@@ -191,7 +191,7 @@ class HistoryEncoderConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> "HistoryEncoderConfig":
-        # One view by default: DESIGN Sec. 7 puts 3 views at ~5-10x the flow-transformer cost of one on
+        # One view by default: a measured CPU budget puts 3 views at ~5-10x the flow-transformer cost of one on
         # this CPU; the env's other cameras are one override away (cameras=(...)).
         # 128 instruction tokens: the byte tokenizer spends one token per byte, and the longest env
         # instructions are ~120 bytes.

@@ -280,7 +280,7 @@ class VLMReviewer(Reviewer):
             if not key or not key.strip():
                 raise ValueError(f"api_key_env: the environment variable {api_key_env} is "
                                  f"{'empty' if key is not None else 'not set'}; set it to the API key, "
-                                 f"or pass api_key_env=None for a server that needs no key")
+                                 f"or pass api_key_env=None (--api-key-env none) for a server that needs no key")
             key = key.strip()
         if isinstance(timeout_s, bool) or not isinstance(timeout_s, (int, float)) or not timeout_s > 0:
             raise ValueError(f"timeout_s: expected a positive number of seconds, got {timeout_s!r}")

@@ -7,7 +7,7 @@ Subcommands:
   and rerun recordings, a "forecast vs reality" sheet and a protocol plot, and prints the table
   (``pact_rl.demo``); ``demo --expert``: a task's scripted expert, a rerun recording (``.rrd``) and a
   PNG contact sheet of the episode;
-* ``experts`` — expert success over seeds with a 95% Wilson interval (``--json`` writes the record);
+* ``experts`` — expert success over seeds with a 95% Wilson interval;
 * ``collect`` — record scripted-expert demonstrations as a LeRobot v3.0 dataset;
 * ``dataset info ROOT`` — episodes, frames, fps, cameras, tasks and feature shapes of a dataset;
 * ``tasks`` — the registered tasks, variants, cameras and action modes;
@@ -31,6 +31,18 @@ Subcommands:
   ``--resume``, ...); ``--help`` lists every config key with its default.
 
 The env benchmark is ``recipes/benchmark_env.py``.
+
+Conventions every subcommand keeps:
+
+* ``--help`` shows each flag's default, and builds without importing torch, mujoco or dm_control
+  (choices come from ``pact_rl.envs.constants``, ``pact_rl.collectors.controller``, ...; a registry
+  users extend, like the proposers, is checked when the flag is read);
+* ``--json [FILE]``: the command's JSON record, printed to stdout in place of the table, or written
+  to ``FILE`` beside the table;
+* ``--api-key-env none``: a VLM server without API keys;
+* a user error is one line on stderr, ``pact-rl <cmd>: error: <field>: expected …, got …``, exit
+  status 2 (``pact_rl.errors``); ``--debug`` (anywhere on the line) or ``PACT_RL_DEBUG=1`` shows its
+  traceback instead.
 """
 
 from __future__ import annotations
@@ -39,34 +51,185 @@ import argparse
 import importlib.util
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
+from pact_rl.errors import UsageError, UsageExit
+
+DEBUG_ENV_VAR = "PACT_RL_DEBUG"
+
+
+# ---------------------------------------------------------------------------- parsers and help
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """A flag's default appended to its help where it has one (not for ``None`` or ``[]``: unset
+    by default; nor for a switch that takes no value, ``--quiet``, ``--no-preflight``: the switch
+    itself is the change)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if ("%(default)" not in text and action.option_strings and action.nargs != 0 and d is not None
+                and d is not argparse.SUPPRESS and d != []):
+            text += " (default: %(default)s)"
+        return text
+
+
+class RawHelpFormatter(argparse.RawDescriptionHelpFormatter, HelpFormatter):
+    """:class:`HelpFormatter` with the description and epilog as written (the recipes' docstrings
+    and config tables)."""
+
+
+_CHOICE = re.compile(r"^invalid choice: (?P<got>.+?) \(choose from (?P<choices>.*)\)$")
+_TYPE = re.compile(r"^invalid (?P<type>\w+) value: (?P<got>.+)$")
+_TYPE_WORDS = {"int": "an integer", "float": "a number"}
+
+
+def error_line(message: str) -> str:
+    """argparse's error ``message`` in the ``<field>: expected …, got …`` form where it has a known
+    shape (an invalid choice or number); other messages as argparse wrote them."""
+    field, sep, rest = message.partition(": ")
+    if not (sep and field.startswith("argument ")):
+        return message
+    field = field[len("argument "):]
+    m = _CHOICE.match(rest)
+    if m:
+        return f"{field}: expected one of {m['choices'].replace(chr(39), '')}, got {m['got']}"
+    m = _TYPE.match(rest)
+    if m and m["type"] in _TYPE_WORDS:
+        return f"{field}: expected {_TYPE_WORDS[m['type']]}, got {m['got']}"
+    return f"{field}: {rest}"
+
+
+class CommandParser(argparse.ArgumentParser):
+    """The parser of every ``pact-rl`` command: :class:`HelpFormatter` by default, and a bad
+    command line is one line on stderr, ``<prog>: error: <field>: expected …, got …`` (no usage
+    block: ``--help`` has it), exit status 2."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
+        line = f"{self.prog}: error: {error_line(message)}"
+        print(line, file=sys.stderr)
+        raise UsageExit(line)
+
+
+def int_at_least(low: int):
+    """An ``argparse`` type: an integer >= ``low``."""
+
+    def parse(raw: str) -> int:
+        try:
+            value = int(raw)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {raw!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def out_folder(raw: str) -> str:
+    """An ``argparse`` type: an output folder, new or existing, but not a file."""
+    if Path(raw).exists() and not Path(raw).is_dir():
+        raise argparse.ArgumentTypeError(f"expected a folder (new or existing), got {raw}, which is a file")
+    return raw
+
+
+class OneProtocol(argparse.Action):
+    """``evaluate --protocol`` / ``--protocols`` (the demo's spelling): ``nargs="+"`` that keeps
+    exactly one protocol, and refuses several in one line (one run writes one ``--out``)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if len(values) != 1:
+            raise argparse.ArgumentError(self, f"expected one protocol (one per run and --out; pact-rl demo "
+                                               f"--protocols runs several), got {len(values)}: {' '.join(values)}")
+        setattr(namespace, self.dest, values[0])
+
+
+def proposer_name(raw: str) -> str:
+    """An ``argparse`` type: a registered proposer. Checked when the flag is read, not listed as
+    choices: users register their own (and the registry imports torch)."""
+    from pact_rl.collectors.proposers import PROPOSERS
+
+    if raw not in PROPOSERS:
+        raise argparse.ArgumentTypeError(
+            f"expected a registered proposer ({', '.join(sorted(PROPOSERS))}; "
+            f"pact_rl.collectors.proposers.register_proposer adds one), got {raw!r}")
+    return raw
+
+
+INPUTS_HELP = ("what the reviewer sees besides the instruction and the current frames: previews (request h "
+               "gets the forecast frames at checkpoints 4..h), current_only (no previews), copied_current "
+               "(the current frame in place of every preview); the reviewer-input conditions of the "
+               "FA/FR diagnostics")
+
+NO_API_KEY = "none"  # the one spelling of "this server needs no API key" (--api-key-env none)
+
+
+def api_key_env(raw: str) -> str | None:
+    """An ``argparse`` type: the environment variable holding the API key, ``None`` for
+    ``--api-key-env none`` (any case; ``''`` too, as before)."""
+    return None if raw.strip().lower() in (NO_API_KEY, "") else raw
+
+
+API_KEY_ENV_HELP = (f"vlm: the environment variable holding the API key (read once, at start); "
+                    f"{NO_API_KEY} for a server that needs no key")
+
+
+def add_json_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--json [FILE]``, the same in every subcommand: ``what`` as JSON, printed to stdout in place
+    of the table (no FILE), or written to FILE beside the table. The value lands as ``True`` or the
+    path (:func:`emit_json`)."""
+    p.add_argument("--json", nargs="?", const=True, default=None, metavar="FILE",
+                   help=f"{what} as JSON: without FILE printed to stdout instead of the table, with FILE "
+                        f"written there (the table still printed)")
+
+
+def emit_json(record, where) -> None:
+    """Print ``record`` as JSON (``where`` is ``True``) or write it to the file ``where``."""
+    text = json.dumps(record, indent=2)
+    if where is True:
+        print(text)
+        return
+    path = Path(where)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    print(f"wrote {path}")
+
+
+IMAGE_SIZE_HELP = "side of the square camera images, in pixels"
+
 
 def _env_args(p: argparse.ArgumentParser, *, cameras: bool = True) -> None:
-    from pact_rl.envs import ACTION_MODES, TASKS, VARIANTS
+    from pact_rl.envs.constants import ACTION_MODES, CAMERAS, MIN_IMAGE_SIZE, VARIANTS
+    from pact_rl.envs.registry import TASKS
 
-    p.add_argument("--task", default="transfer_cube", choices=TASKS)
-    p.add_argument("--variant", default="clean", choices=VARIANTS)
-    p.add_argument("--action-mode", default="joint", choices=ACTION_MODES)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", default="transfer_cube", choices=TASKS, help="the bimanual task (pact-rl tasks)")
+    p.add_argument("--variant", default="clean", choices=VARIANTS,
+                   help="clean, or randomized (colours, lighting, distractors, camera jitter, wider placement)")
+    p.add_argument("--action-mode", default="joint", choices=ACTION_MODES,
+                   help="joint: 14-D joint targets; ee: 16-D end-effector poses reached through IK")
+    p.add_argument("--seed", type=int, default=0, help="env seed of the first episode (episode i: seed + i)")
     if cameras:
-        from pact_rl.envs import CAMERAS
-
-        p.add_argument("--cameras", nargs="+", default=list(CAMERAS), choices=CAMERAS)
-        p.add_argument("--image-size", type=int, default=96)
+        p.add_argument("--cameras", nargs="+", default=list(CAMERAS), choices=CAMERAS, help="the cameras rendered")
+        p.add_argument("--image-size", type=int_at_least(MIN_IMAGE_SIZE), default=96, help=IMAGE_SIZE_HELP)
 
 
 def run_args(p: argparse.ArgumentParser, *, max_steps: int) -> None:
     """The episode-run flags ``evaluate`` and ``harvest-proposals`` share (``--quiet`` included;
     ``--out`` is each command's own)."""
-    from pact_rl.envs import CAMERAS
+    from pact_rl.envs.constants import CAMERAS, MIN_IMAGE_SIZE
 
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--cameras", nargs="+", default=["top"], choices=CAMERAS)
-    p.add_argument("--image-size", type=int, default=96)
-    p.add_argument("--max-steps", type=int, default=max_steps)
+    p.add_argument("--episodes", type=int_at_least(1), default=10,
+                   help="episodes, on env seeds seed .. seed + episodes - 1")
+    p.add_argument("--workers", type=int_at_least(1), default=1, help="env worker processes running episodes at once")
+    p.add_argument("--cameras", nargs="+", default=["top"], choices=CAMERAS,
+                   help="the cameras rendered: what the proposer and the reviewer see")
+    p.add_argument("--image-size", type=int_at_least(MIN_IMAGE_SIZE), default=96, help=IMAGE_SIZE_HELP)
+    p.add_argument("--max-steps", type=int_at_least(1), default=max_steps, help="episode step limit (50 Hz env steps)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -90,8 +253,6 @@ def cmd_demo(args) -> int:
     if not args.expert:
         from pact_rl.demo import run_demo
 
-        if args.episodes < 1:
-            raise SystemExit(f"pact-rl demo: error: --episodes must be >= 1, got {args.episodes}")
         try:
             run_demo(task=args.task, seed=args.seed, episodes=args.episodes, protocols=args.protocols,
                      checkpoint=args.checkpoint, reviewer_checkpoint=args.reviewer_checkpoint,
@@ -130,10 +291,13 @@ def cmd_demo(args) -> int:
 def cmd_experts(args) -> int:
     from pact_rl.envs.experts.evaluate import evaluate_expert
 
-    if args.episodes < 1:
-        raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
     report = evaluate_expert(args.task, variant=args.variant, action_mode=args.action_mode,
                              episodes=args.episodes, seed=args.seed, progress=not args.quiet)
+    record = {k: getattr(report, k) for k in
+              ("task", "variant", "action_mode", "episodes", "successes", "success_rate", "seeds")}
+    if args.json is True:
+        emit_json(record, True)
+        return 0
     lo, hi = report.wilson_95
     header = f"{'task':<14} {'variant':<11} {'mode':<6} {'episodes':>8} {'successes':>9} {'rate':>7}  95% Wilson"
     print(header)
@@ -144,12 +308,7 @@ def cmd_experts(args) -> int:
     if failed:
         print(f"failed seeds: {failed}")
     if args.json:
-        record = {k: getattr(report, k) for k in
-                  ("task", "variant", "action_mode", "episodes", "successes", "success_rate", "seeds")}
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(record, indent=2))
-        print(f"wrote {path}")
+        emit_json(record, args.json)
     return 0
 
 
@@ -169,8 +328,8 @@ def cmd_dataset_info(args) -> int:
     from pact_rl.data.lerobot import open_dataset
 
     info = open_dataset(args.root).summary()
-    if args.json:
-        print(json.dumps(info, indent=2))
+    if args.json is True:
+        emit_json(info, True)
         return 0
     print(f"dataset:  {info['root']} (LeRobot {info['codebase_version']})")
     print(f"episodes: {info['episodes']}   frames: {info['frames']}   fps: {info['fps']}")
@@ -181,11 +340,14 @@ def cmd_dataset_info(args) -> int:
     print("features:")
     for k, f in info["features"].items():
         print(f"  {k:<32} {f['dtype']:<8} {f['shape']}")
+    if args.json:
+        emit_json(info, args.json)
     return 0
 
 
 def cmd_tasks(args) -> int:
-    from pact_rl.envs import ACTION_MODES, CAMERAS, TASKS, VARIANTS
+    from pact_rl.envs.constants import ACTION_MODES, CAMERAS, VARIANTS
+    from pact_rl.envs.registry import TASKS
 
     print("tasks:        " + ", ".join(TASKS))
     print("variants:     " + ", ".join(VARIANTS))
@@ -194,14 +356,13 @@ def cmd_tasks(args) -> int:
     return 0
 
 
-def _option(raw: str) -> tuple[str, object]:
+def _option(raw: str) -> tuple[str, str]:
+    """``KEY=VALUE`` as ``(key, value)`` with the value as typed: it is parsed against the signature
+    of the factory it goes to (``pact_rl.options.check_options``: ``bf16=False`` is ``False``)."""
     key, sep, value = raw.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {raw!r}")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
+    return key, value
 
 
 def check_timeouts(command: str, deadline_s: float, timeout_s: float | None) -> float:
@@ -219,20 +380,27 @@ def check_timeouts(command: str, deadline_s: float, timeout_s: float | None) -> 
 
 
 def cmd_evaluate(args) -> int:
-    from pact_rl.collectors.evaluate import EvalConfig, evaluate
+    from pact_rl.collectors.evaluate import EvalConfig, all_reviews_faulted, check_reviewer_options, evaluate
+    from pact_rl.collectors.proposers import check_proposer_options
 
     proposer_options = dict(args.proposer_option or [])
     if args.proposer == "scripted":
         proposer_options = {"noise": args.noise, "bad_prob": args.bad_prob,
                             "bad_scale": args.bad_scale, **proposer_options}
-    extra = dict(args.reviewer_option or [])
-    timeout_s = check_timeouts("evaluate", args.deadline_s, extra.pop("timeout_s", args.timeout_s))
     reviewer_options = {}
     if args.reviewer == "vlm":
-        reviewer_options = {"base_url": args.base_url, "model": args.model,
-                            "api_key_env": args.api_key_env or None, "timeout_s": timeout_s}
-    reviewer_options.update(extra)
+        reviewer_options = {"base_url": args.base_url, "model": args.model, "api_key_env": args.api_key_env or None}
+    reviewer_options.update(args.reviewer_option or [])
     try:
+        # KEY=VALUE read against the factory's signature: a typo or a misread value stops here
+        proposer_options = check_proposer_options(args.proposer, proposer_options, what="--proposer-option")
+        if args.reviewer != "none":
+            reviewer_options = check_reviewer_options(args.reviewer, reviewer_options, what="--reviewer-option")
+        elif reviewer_options:
+            raise ValueError(f"--reviewer-option: --reviewer none takes no options, got {', '.join(reviewer_options)}")
+        timeout_s = check_timeouts("evaluate", args.deadline_s, reviewer_options.pop("timeout_s", args.timeout_s))
+        if args.reviewer == "vlm":
+            reviewer_options["timeout_s"] = timeout_s
         cfg = EvalConfig(task=args.task, protocol=args.protocol, proposer=args.proposer,
                          proposer_options=proposer_options, reviewer=args.reviewer,
                          reviewer_options=reviewer_options, episodes=args.episodes, seed=args.seed,
@@ -240,8 +408,11 @@ def cmd_evaluate(args) -> int:
                          max_steps=args.max_steps, variant=args.variant, cameras=tuple(args.cameras),
                          image_size=args.image_size, action_mode=args.action_mode,
                          inputs=args.inputs, max_resamples=args.max_resamples,
-                         deadline_s=args.deadline_s, progress=not args.quiet)
+                         deadline_s=args.deadline_s, progress=not args.quiet, overwrite=args.overwrite,
+                         preflight=args.preflight, allow_task_mismatch=args.allow_task_mismatch)
         info = evaluate(cfg)
+    except UsageError:
+        raise  # main prints it, the library's field named by its flag (task -> --task)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"pact-rl evaluate: error: {e}") from None
     a = info["aggregate"]
@@ -257,7 +428,14 @@ def cmd_evaluate(args) -> int:
     print(f"decisions={a['decisions']} mean approved horizon="
           f"{'-' if mah is None else f'{mah:.2f}'} proposals/decision={'-' if ppd is None else f'{ppd:.2f}'}")
     print(f"terminations: {a['terminations']}  technical faults: {a['technical_faults']}")
+    checkpoint = info["provenance"]["checkpoint"]
+    if checkpoint is not None and checkpoint["task"] is None:
+        print(f"task: {checkpoint['task_check']}")
     print(f"wrote {Path(args.out) / 'eval_info.json'}")
+    if all_reviews_faulted(info):
+        print(f"pact-rl evaluate: error: every review faulted ({a['technical_faults']} technical faults): the "
+              f"reviewer never answered; see the exceptions in {Path(args.out) / 'eval_info.json'}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -297,6 +475,12 @@ def _evaluation_line(e: dict) -> str:
         extra.append(f"seeds {min(seeds)}..{max(seeds)}")
     if "reviewer" in e:
         extra.append(f"reviewer {e['reviewer'] or 'none'}" + (" (privileged)" if e.get("privileged") else ""))
+    precision = e.get("precision")
+    if isinstance(precision, dict) and isinstance(precision.get("bf16"), bool):
+        extra.append("bf16 autocast" if precision["bf16"] else "fp32")
+    cpu = (e.get("provenance") or {}).get("cpu")
+    if isinstance(cpu, dict) and cpu.get("model"):
+        extra.append(f"{cpu['model']} ({cpu.get('capability', '?')})")
     return " ".join(parts) + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -370,12 +554,11 @@ def cmd_pretrained_list(args) -> int:
     from pact_rl import pretrained
 
     names = pretrained.list(root=args.root)
-    if args.json:
-        print(json.dumps({n: pretrained.info(n, root=args.root) for n in names}, indent=2))
+    if args.json is True:
+        emit_json({n: pretrained.info(n, root=args.root) for n in names}, True)
         return 0
     if not names:
         print("no shipped checkpoints (searched " + ", ".join(map(str, pretrained.roots(args.root))) + ")")
-        return 0
     for n in names:
         folder = pretrained.path(n, root=args.root)
         size = _folder_size(folder)[1]
@@ -390,6 +573,8 @@ def cmd_pretrained_list(args) -> int:
                 print(f"  {line}")
         if (folder / "reviewer").is_dir():  # optional: a learned reviewer of this policy (pretrained.reviewer)
             print(f"  reviewer: {reviewer_summary(folder / 'reviewer')}")
+    if args.json:
+        emit_json({n: pretrained.info(n, root=args.root) for n in names}, args.json)
     return 0
 
 
@@ -414,18 +599,6 @@ def recipes_dir() -> Path:
     part of the installed package)."""
     env = os.environ.get(RECIPES_ENV_VAR)
     return Path(env) if env else Path(__file__).resolve().parents[1] / "recipes"
-
-
-class _RecipeHelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """The recipe's description and the config epilog as written; a flag's default where it has one."""
-
-    def _get_help_string(self, action):
-        text = action.help or ""
-        d = action.default
-        if ("%(default)" not in text and action.option_strings and d is not None and d is not False
-                and d is not argparse.SUPPRESS and d != []):
-            text += " (default: %(default)s)"
-        return text
 
 
 def _flatten(d: dict, prefix: str = ""):
@@ -466,14 +639,14 @@ def recipe_epilog(module, name: str) -> str:
 
 
 def recipe_parser(module, name: str, prog: str) -> argparse.ArgumentParser:
-    """The recipe's own parser (its ``build_parser()``) named ``prog``, its ``--help`` ending with
-    every config key's default."""
-    parser = module.build_parser()
-    parser.prog = prog
-    parser.formatter_class = _RecipeHelpFormatter
+    """The recipe's own parser (its ``build_parser()``: every flag, default and group) as a
+    :class:`CommandParser` named ``prog`` (defaults in ``--help``, one-line errors), its ``--help``
+    ending with every config key's default."""
+    own = module.build_parser()
     epilog = recipe_epilog(module, name)
-    parser.epilog = f"{parser.epilog}\n\n{epilog}" if parser.epilog else epilog
-    return parser
+    return CommandParser(prog=prog, description=own.description, parents=[own], add_help=False,
+                         formatter_class=RawHelpFormatter,
+                         epilog=f"{own.epilog}\n\n{epilog}" if own.epilog else epilog)
 
 
 def load_recipe(name: str, *, prog: str | None = None):
@@ -517,111 +690,173 @@ def cmd_diagnose_policy(args) -> int:
     return 0
 
 
+HARVEST_HELP = ("run w/o-PR episodes and save random decisions with decoded previews and replay labels "
+                "(the review diagnostic set)")
+
+
+def harvest_parser() -> argparse.ArgumentParser:
+    """``pact-rl harvest-proposals``' parser (``pact_rl.collectors.harvest.add_harvest_parser``),
+    built only when that command runs: its module needs torch, the other commands' parsers do not."""
+    from pact_rl.collectors.harvest import add_harvest_parser
+
+    sub = CommandParser(prog="pact-rl").add_subparsers(dest="command", required=True)
+    return add_harvest_parser(sub)
+
+
+def cmd_harvest_proposals(args) -> int:
+    """``pact-rl harvest-proposals``: its own parser (:func:`harvest_parser`) on the arguments as given."""
+    inner = harvest_parser().parse_args(args.recipe_argv)
+    inner.argv = args.argv  # the whole command line, as the harvest record keeps it
+    return inner.func(inner)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pact-rl", description=__doc__.split("\n\n")[0])
+    """Every subcommand's parser. Imports no torch, mujoco, dm_control or torchrl: the choices come
+    from light constants modules, and the commands whose parsers need those (train-*,
+    diagnose-policy, harvest-proposals) build theirs when they run."""
+    parser = CommandParser(prog="pact-rl", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--debug", action="store_true",
+                        help=f"a user error shows its traceback instead of one line (also {DEBUG_ENV_VAR}=1; "
+                             f"accepted anywhere on the command line)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("demo", help="the shipped model closed-loop with Proposal Review and Full: recordings, "
-                                    "a forecast-vs-reality sheet, a plot, a table (--expert: a scripted expert episode)",
+    demo_help = ("the shipped model closed-loop with Proposal Review and Full: recordings, a forecast-vs-reality "
+                 "sheet, a plot, a table (--expert: a scripted expert episode)")
+    p = sub.add_parser("demo", help=demo_help,
                        description="Runs the shipped model closed-loop with Proposal Review and with Full on the "
                                    "same seeds (pact_rl.demo.run_demo); --expert runs a task's scripted expert "
                                    "instead (a rerun .rrd and a PNG contact sheet).")
-    from pact_rl.collectors.planner import PROTOCOLS as _PROTOCOLS
-    from pact_rl.envs import ACTION_MODES, CAMERAS, TASKS, VARIANTS
+    from pact_rl.collectors.controller import PROTOCOLS
+    from pact_rl.envs.constants import ACTION_MODES, CAMERAS, MIN_IMAGE_SIZE, VARIANTS
+    from pact_rl.envs.registry import TASKS
     from pact_rl.precision import add_bf16_argument
 
     p.add_argument("--expert", action="store_true", help="run the task's scripted expert instead of the model")
-    p.add_argument("--task", default="transfer_cube", choices=TASKS)
+    p.add_argument("--task", default="transfer_cube", choices=TASKS, help="the bimanual task (pact-rl tasks)")
     p.add_argument("--seed", type=int, default=0, help="env seed (of the first episode; episode i: seed + i)")
-    p.add_argument("--out", default="runs/demo", help="output directory (default: runs/demo)")
+    p.add_argument("--out", default="runs/demo", type=out_folder,
+                   help="output folder (<protocol>/eval_info.json, recordings, the sheet and the plot)")
     g = p.add_argument_group("the model demo (default)")
-    g.add_argument("--episodes", type=int, default=None, help="episodes per protocol (default 2)")
-    g.add_argument("--protocols", nargs="+", default=None, choices=_PROTOCOLS, help="default: pr full")
+    g.add_argument("--episodes", type=int_at_least(1), default=None, help="episodes per protocol (default 2)")
+    g.add_argument("--protocols", "--protocol", nargs="+", default=None, choices=PROTOCOLS, metavar="PROTOCOL",
+                   help=f"the protocols ({', '.join(PROTOCOLS)}) to run, each on the same seeds, one folder each "
+                        f"under --out (default: pr full; --protocol is the same flag)")
     g.add_argument("--checkpoint", default=None, help="policy: a shipped name or a checkpoint folder "
                                                       "(default tiny-transfer-cube)")
     g.add_argument("--reviewer-checkpoint", default=None,
                    help="learned reviewer folder or shipped policy name (default: the one shipped with --checkpoint)")
-    g.add_argument("--workers", type=int, default=None, help="env workers (default min(episodes, 2))")
-    g.add_argument("--max-steps", type=int, default=None, help="episode step limit (default 400)")
+    g.add_argument("--workers", type=int_at_least(1), default=None, help="env workers (default min(episodes, 2))")
+    g.add_argument("--max-steps", type=int_at_least(1), default=None, help="episode step limit (default 400)")
     g.add_argument("--quiet", action="store_true", help="no progress bars")
     add_bf16_argument(g, default=None, help="the policy's bf16 autocast: auto (default: bf16 only where the CPU "
                                             "computes it natively, AMX or AVX512_BF16), true, false")
     g = p.add_argument_group("the scripted-expert demo (--expert)")
-    g.add_argument("--variant", default=None, choices=VARIANTS, help="default clean")
-    g.add_argument("--action-mode", default=None, choices=ACTION_MODES, help="default joint")
-    g.add_argument("--cameras", nargs="+", default=None, choices=CAMERAS, help="default: all")
-    g.add_argument("--image-size", type=int, default=None, help="default 96")
+    g.add_argument("--variant", default=None, choices=VARIANTS, help="the task variant (default clean)")
+    g.add_argument("--action-mode", default=None, choices=ACTION_MODES,
+                   help="the expert's action mode: joint or ee (default joint)")
+    g.add_argument("--cameras", nargs="+", default=None, choices=CAMERAS,
+                   help="the cameras recorded (default: all)")
+    g.add_argument("--image-size", type=int_at_least(MIN_IMAGE_SIZE), default=None,
+                   help=f"{IMAGE_SIZE_HELP} (default 96)")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("experts", help="scripted-expert success table over seeds")
+    what = "scripted-expert success over seeds with a 95% Wilson interval"
+    p = sub.add_parser("experts", help=what.replace("%", "%%"), description=f"The {what}.")
     _env_args(p, cameras=False)
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--json", default=None, help="write the success record to this JSON file")
+    p.add_argument("--episodes", type=int_at_least(1), default=100, help="episodes (env seeds seed, seed + 1, ...)")
+    add_json_argument(p, "the success record (task, variant, action_mode, episodes, successes, success_rate, seeds)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experts)
 
-    p = sub.add_parser("collect", help="record expert demonstrations as a LeRobot v3.0 dataset")
+    what = "record scripted-expert demonstrations as a LeRobot v3.0 dataset"
+    p = sub.add_parser("collect", help=what,
+                       description=f"{what[0].upper()}{what[1:]}; failed expert episodes are discarded and counted.")
     _env_args(p)
-    p.add_argument("--episodes", type=int, required=True, help="successful episodes to write")
-    p.add_argument("--out", required=True, help="new dataset directory (must not exist or be empty)")
+    p.add_argument("--episodes", type=int_at_least(1), required=True, help="successful episodes to write")
+    p.add_argument("--out", required=True, help="the new dataset folder (must not exist, or be empty)")
     p.set_defaults(func=cmd_collect)
 
-    p = sub.add_parser("dataset", help="inspect LeRobot datasets")
+    p = sub.add_parser("dataset", help="inspect LeRobot datasets", description="Inspect local LeRobot datasets.")
     dsub = p.add_subparsers(dest="dataset_command", required=True, metavar="COMMAND")
-    q = dsub.add_parser("info", help="episodes, frames, fps, cameras, tasks and feature shapes")
-    q.add_argument("root")
-    q.add_argument("--json", action="store_true", help="print JSON")
+    what = "episodes, frames, fps, cameras, tasks and feature shapes of a LeRobot v3.0 dataset"
+    q = dsub.add_parser("info", help=what, description=f"The {what}.")
+    q.add_argument("root", help="the dataset folder (the one holding meta/info.json)")
+    add_json_argument(q, "the summary")
     q.set_defaults(func=cmd_dataset_info)
 
-    from pact_rl.collectors.proposers import PROPOSERS
-    from pact_rl.envs import CAMERAS
+    from pact_rl.collectors.review import INPUT_CONDITIONS
 
-    p = sub.add_parser("evaluate", help="closed-loop evaluation (PR / full / fixed12 / fixed6); "
-                                        "writes eval_info.json")
+    what = "closed-loop evaluation of a proposer under one protocol (pr / full / fixed12 / fixed6) on fixed seeds"
+    p = sub.add_parser("evaluate", help=f"{what}; writes eval_info.json",
+                       description=f"The {what}; writes <out>/eval_info.json (every episode's decisions and the "
+                                   f"aggregates) and, with --record, one rerun recording per episode.")
     _env_args(p, cameras=False)
-    p.add_argument("--protocol", required=True, choices=("pr", "full", "fixed12", "fixed6"))
-    p.add_argument("--proposer", default="scripted", choices=sorted(PROPOSERS),
-                   help="a registered proposer (pact_rl.collectors.proposers.register_proposer)")
+    p.add_argument("--protocol", "--protocols", required=True, nargs="+", choices=PROTOCOLS, action=OneProtocol,
+                   metavar="PROTOCOL",
+                   help="pr: execute the reviewed prefix (Proposal Review); full / fixed12 / fixed6: execute the "
+                        "first 16 / 12 / 6 actions of every chunk, no review. One protocol per run and --out "
+                        "(pact-rl demo --protocols runs several); --protocols is the same flag")
+    p.add_argument("--proposer", default="scripted", type=proposer_name,
+                   help="a registered proposer: scripted (the expert plus noise), policy (a trained PACT-WAM), "
+                        "or one added with pact_rl.collectors.proposers.register_proposer")
     p.add_argument("--proposer-option", type=_option, action="append", metavar="KEY=VALUE",
-                   help="extra proposer factory argument (JSON value), repeatable; policy: "
+                   help="proposer factory argument, read as its parameter's type (bools: true/false/yes/no/1/0), "
+                        "repeatable; an unknown key is refused; policy: "
                         "checkpoint=PATH or a shipped name (pact-rl pretrained list), bf16=auto|true|false "
                         "(default auto: bf16 only where the CPU computes it natively)")
-    p.add_argument("--noise", type=float, default=0.02, help="scripted: Gaussian noise std")
-    p.add_argument("--bad-prob", type=float, default=0.0, help="scripted: bad-proposal probability")
-    p.add_argument("--bad-scale", type=float, default=0.3, help="scripted: bad-proposal offset std")
+    p.add_argument("--noise", type=float, default=0.02,
+                   help="scripted: std of the Gaussian noise added to every expert action")
+    p.add_argument("--bad-prob", type=float, default=0.0,
+                   help="scripted: probability that a proposal goes wrong part-way (a drifting offset)")
+    p.add_argument("--bad-scale", type=float, default=0.3, help="scripted: std of a bad proposal's offset")
     p.add_argument("--reviewer", default="none", choices=("replay", "vlm", "learned", "none"),
-                   help="learned: --reviewer-option checkpoint=PATH or a shipped policy name (tiny-transfer-cube)")
-    p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root")
-    p.add_argument("--model", default=None, help="vlm: model name")
-    p.add_argument("--api-key-env", default="OPENAI_API_KEY",
-                   help="vlm: environment variable with the API key ('' for none)")
+                   help="who reviews each proposal under pr: replay (replays the prefix on the simulator; "
+                        "privileged), vlm (an OpenAI-compatible vision-language model server), learned (a "
+                        "trained reviewer: --reviewer-option checkpoint=PATH or a shipped policy name, "
+                        "tiny-transfer-cube), none (the fixed-prefix protocols)")
+    p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root, e.g. http://127.0.0.1:8000/v1")
+    p.add_argument("--model", default=None, help="vlm: the model name the server serves")
+    p.add_argument("--api-key-env", default="OPENAI_API_KEY", type=api_key_env, help=API_KEY_ENV_HELP)
     p.add_argument("--timeout-s", type=float, default=None,
                    help="vlm: socket timeout of one request, at most --deadline-s (default: the deadline)")
     p.add_argument("--reviewer-option", type=_option, action="append", metavar="KEY=VALUE",
-                   help="extra reviewer argument (JSON value), repeatable, e.g. token_field=max_tokens "
+                   help="reviewer argument, read as its parameter's type, repeatable, e.g. token_field=max_tokens "
                         "temperature=0 max_tokens=4096 for vlm")
-    p.add_argument("--inputs", default="previews", choices=("previews", "current_only", "copied_current"))
-    p.add_argument("--max-resamples", type=int, default=3)
+    p.add_argument("--inputs", default="previews", choices=INPUT_CONDITIONS, help=INPUTS_HELP)
+    p.add_argument("--max-resamples", type=int_at_least(0), default=3,
+                   help="pr: fresh proposals after one with k = 0 (vetoed or withheld) before the episode aborts "
+                        "as a failure")
     p.add_argument("--deadline-s", type=float, default=30.0,
                    help="deadline of each review request, from when it starts (seconds)")
     run_args(p, max_steps=400)
-    p.add_argument("--out", required=True, help="output directory (eval_info.json, recordings/)")
+    p.add_argument("--out", required=True, type=out_folder, help="output folder (eval_info.json, recordings/)")
     p.add_argument("--record", action="store_true", help="a rerun .rrd per episode")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier run's results in --out (default: refuse when --out holds eval_info.json)")
+    p.add_argument("--no-preflight", dest="preflight", action="store_false",
+                   help="pr: skip the one review request sent before the first episode to check that the "
+                        "reviewer answers")
+    p.add_argument("--allow-task-mismatch", action="store_true",
+                   help="evaluate a policy on a task other than the training task its checkpoint records")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("pretrained", help="shipped policy checkpoints (load by name: pact_rl.pretrained.load)")
+    what = "shipped policy checkpoints (load by name: pact_rl.pretrained.load)"
+    p = sub.add_parser("pretrained", help=what, description=f"The {what}.")
     psub = p.add_subparsers(dest="pretrained_command", required=True, metavar="COMMAND")
     root_help = "look names up only here (default: $PACT_RL_PRETRAINED, then the installed package's folder)"
-    q = psub.add_parser("list", help="each shipped checkpoint with its training and evaluation summary")
+    what = "each shipped checkpoint with its training and evaluation summary"
+    q = psub.add_parser("list", help=what, description=f"Lists {what}.")
     q.add_argument("--root", default=None, help=root_help)
-    q.add_argument("--json", action="store_true", help="print every training record as JSON")
+    add_json_argument(q, "every checkpoint's training record, by name")
     q.set_defaults(func=cmd_pretrained_list)
-    q = psub.add_parser("info", help="one checkpoint's training record (record.json)")
-    q.add_argument("name")
+    what = "one checkpoint's training record (record.json), printed as JSON"
+    q = psub.add_parser("info", help=what, description=f"Prints {what}.")
+    q.add_argument("name", help="a shipped checkpoint name (pact-rl pretrained list)")
     q.add_argument("--root", default=None, help=root_help)
     q.set_defaults(func=cmd_pretrained_info)
 
-    p = sub.add_parser("tasks", help="list the registered tasks and their options")
+    what = "the registered tasks, variants, cameras and action modes"
+    p = sub.add_parser("tasks", help=f"list {what}", description=f"Lists {what}.")
     p.set_defaults(func=cmd_tasks)
 
     what = {"train-codec": "train the image codec", "train-wam": "train the world-action model",
@@ -639,22 +874,73 @@ def build_parser() -> argparse.ArgumentParser:
     from pact_rl.collectors.diagnostics import add_diagnose_review_parser
 
     add_diagnose_review_parser(sub)  # pact-rl diagnose-review PROPOSALS_DIR --reviewer replay|vlm
-    from pact_rl.collectors.harvest import add_harvest_parser
-
-    add_harvest_parser(sub)  # pact-rl harvest-proposals --proposer policy --proposer-option checkpoint=...
+    # pact-rl harvest-proposals --proposer policy --proposer-option checkpoint=... (harvest_parser())
+    p = sub.add_parser("harvest-proposals", add_help=False, help=f"{HARVEST_HELP}; --help lists the flags")
+    p.set_defaults(func=cmd_harvest_proposals, recipe_argv=[], forward_argv=True)
     return parser
 
 
+def _subcommand(parser: argparse.ArgumentParser, args) -> argparse.ArgumentParser:
+    """The (innermost) subparser ``args`` was parsed by: ``pact-rl dataset info``'s for
+    ``dataset info``."""
+    while True:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        name = getattr(args, subs[0].dest, None) if subs else None
+        if name is None:
+            return parser
+        parser = subs[0].choices[name]
+
+
+def _flag_names(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """``dest -> the flag a user types`` (its first long option; a positional's name)."""
+    names = {}
+    for a in parser._actions:
+        longs = [o for o in a.option_strings if o.startswith("--")] or a.option_strings
+        names[a.dest] = longs[0] if longs else (a.metavar if isinstance(a.metavar, str) else a.dest)
+    return names
+
+
+def _debug(argv: list[str]) -> tuple[list[str], bool]:
+    """``argv`` without ``--debug`` (accepted anywhere: a recipe's arguments never see it), and
+    whether it, or ``$PACT_RL_DEBUG`` (any value but ``0`` or empty), asks for tracebacks."""
+    rest = [a for a in argv if a != "--debug"]
+    return rest, len(rest) < len(argv) or os.environ.get(DEBUG_ENV_VAR, "").strip() not in ("", "0")
+
+
 def main(argv: list[str] | None = None) -> int:
+    """``pact-rl``: parse, run the subcommand. A user error (:class:`pact_rl.errors.UsageError`, a
+    :class:`~pact_rl.data.lerobot.DatasetFormatError`, a command's ``SystemExit`` with a message)
+    is one line on stderr and ``SystemExit`` status 2 (:class:`~pact_rl.errors.UsageExit`);
+    ``--debug`` / ``PACT_RL_DEBUG=1`` re-raise it with its traceback. Anything else is a bug and
+    keeps its traceback."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    argv, debug = _debug(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, as records keep it
+    args.argv = list(argv)  # the command line, as records keep it
+    command = _subcommand(parser, args)
     if getattr(args, "forward_argv", False):  # pact-rl train-*: the recipe parses its own arguments
         args.recipe_argv = extra
     elif extra:
-        parser.error(f"unrecognized arguments: {' '.join(extra)}")
-    return args.func(args)
+        command.error(f"unrecognized arguments: {' '.join(extra)}")
+    from pact_rl.data.lerobot import DatasetFormatError
+
+    try:
+        return args.func(args)
+    except (UsageError, DatasetFormatError) as e:
+        if debug:
+            raise
+        field = getattr(e, "field", None)
+        text = str(e)
+        if field is not None and not field.startswith("-"):  # the library's name -> the flag that sets it
+            text = f"{_flag_names(command).get(field, field)}{text[len(field):]}"
+        line = f"{command.prog}: error: {text}"
+    except SystemExit as e:  # a command's own one-line refusal: the same status as the rest
+        if debug or not isinstance(e.code, str) or isinstance(e, UsageExit):
+            raise
+        line = e.code
+    print(line, file=sys.stderr)
+    raise UsageExit(line) from None
 
 
 if __name__ == "__main__":

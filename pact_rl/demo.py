@@ -10,6 +10,8 @@ learned reviewer, runs ``episodes`` episodes of ``task`` from env seed ``seed`` 
     <out>/forecast_vs_reality.png                   forecast_sheet: one decision per episode
     <out>/protocols.png                             protocol_plot: success and mean approved k
 
+Each run replaces what the previous one wrote there (``evaluate``'s ``overwrite=True``).
+
 :func:`forecast_sheet` reads the recordings back with rerun's reader (``rerun.chunk.RrdReader``):
 for one decision per episode it puts the settled proposal's decoded previews at t+4/8/12/16 (the
 ``review/attempt<i>/h<h>/<cam>`` entities at the decision step t, ``i`` the last proposal) above
@@ -375,7 +377,8 @@ def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
                          reviewer="learned" if pr else None,
                          reviewer_options={"checkpoint": str(reviewer_checkpoint)} if pr else {},
                          episodes=episodes, seed=seed, workers=workers, out=str(out / protocol), record=True,
-                         max_steps=max_steps, cameras=tuple(cameras), image_size=image_size, progress=progress)
+                         max_steps=max_steps, cameras=tuple(cameras), image_size=image_size, progress=progress,
+                         overwrite=True)  # the demo writes the same folders every time it runs
         infos[protocol] = evaluate(cfg)
     sheet_protocol = "pr" if "pr" in infos else protocols[0]
     info = infos[sheet_protocol]

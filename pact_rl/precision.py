@@ -37,7 +37,8 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-import torch
+# torch is imported inside the functions that ask it, so parsing a setting (add_bf16_argument, the
+# command line's parsers) needs no torch import.
 
 __all__ = ["BF16_CHOICES", "Bf16Choice", "bf16_request", "bf16_setting", "native_bf16", "resolve_bf16",
            "add_bf16_argument", "cpu_model", "cpu_summary"]
@@ -133,6 +134,8 @@ def _cpuinfo_flags() -> set[str]:
 def _cpu_bf16_features() -> dict[str, bool]:
     """``{"amx": bool, "avx512_bf16": bool}``: what the CPU itself has (torch's checks, else
     ``/proc/cpuinfo``)."""
+    import torch
+
     cpu = getattr(torch, "cpu", None)
     amx_check = getattr(cpu, "_is_amx_tile_supported", None)
     avx_check = getattr(cpu, "_is_avx512_bf16_supported", None)
@@ -151,6 +154,8 @@ def _cpu_bf16_features() -> dict[str, bool]:
 
 def _cpu_capability() -> str:
     """ATen's CPU capability (``"AVX2"``, ``"AVX512"``, ``"DEFAULT"``, ...)."""
+    import torch
+
     try:
         return str(torch.backends.cpu.get_cpu_capability())
     except Exception:  # noqa: BLE001
@@ -176,6 +181,8 @@ def native_bf16(device="cpu") -> tuple[bool, str]:
         ``(native, detail)``, e.g. ``(False, "CPU capability AVX2, no AMX or AVX512_BF16 (bf16
         autocast is emulated and slower here)")``.
     """
+    import torch
+
     kind = torch.device(device).type
     if kind == "cuda":
         if not torch.cuda.is_available():
@@ -216,6 +223,8 @@ def resolve_bf16(value="auto", device="cpu", *, field: str = "bf16") -> Bf16Choi
     """
     if isinstance(value, Bf16Choice):
         return value
+    import torch
+
     requested = bf16_request(value, field=field)
     kind = torch.device(device).type
     native, detail = native_bf16(device)
@@ -269,6 +278,8 @@ def cpu_model() -> str | None:
 def cpu_summary() -> str:
     """One line for a run's header:
     ``CPU: <model>, torch capability <cap>, <n> threads, bf16 auto -> <choice> — <why>``."""
+    import torch
+
     native, detail = native_bf16("cpu")
     return (f"CPU: {cpu_model() or 'unknown'}, torch capability {_cpu_capability()}, "
             f"{torch.get_num_threads()} threads, bf16 auto -> {'bf16' if native else 'fp32'} — {detail}")

@@ -18,7 +18,10 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["config_from_dict", "apply_override", "warmup_cosine", "autocast", "resolve_precision", "checkpoint_dir",
+from pact_rl.errors import UsageError
+
+__all__ = ["load_config", "config_from_dict", "apply_override", "warmup_cosine", "autocast", "resolve_precision",
+           "checkpoint_dir",
            "latest_checkpoint", "commit_checkpoint", "RECORD_BASE", "portable_path", "recorded_path",
            "portable_command", "portable_record", "machine_record"]
 
@@ -87,22 +90,45 @@ def machine_record() -> dict:
 
 
 # ----------------------------------------------------------------------------------------- config
-def config_from_dict(cls, d: dict):
-    """Build dataclass ``cls`` from nested dict ``d``; unknown fields raise (naming the section and
-    the known fields); nested dataclass fields recurse; list values of tuple-typed defaults become
-    tuples."""
+def load_config(path, *, field: str = "--config") -> dict:
+    """The JSON object in the config file ``path``. A missing, unreadable or corrupt file, or one
+    that does not hold a JSON object, is a ``pact_rl.errors.UsageError`` naming ``field`` and the
+    file (for bad JSON also the line and column)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError as e:
+        raise UsageError(field, "a JSON config file", f"{path}, which does not exist") from e
+    except (OSError, UnicodeDecodeError) as e:
+        raise UsageError(field, "a readable JSON config file", f"{path} ({getattr(e, 'strerror', None) or e})") from e
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise UsageError(field, "a JSON config file",
+                         f"{path}, which is not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from e
     if not isinstance(d, dict):
-        raise TypeError(f"{cls.__name__}: expected a JSON object, got {type(d).__name__}")
+        raise UsageError(field, "a JSON object of config sections", f"{path}, which holds a JSON {type(d).__name__}")
+    return d
+
+
+def config_from_dict(cls, d: dict, *, where: str | None = None):
+    """Build dataclass ``cls`` from nested dict ``d``; unknown fields raise ``UsageError`` naming
+    the section (``where``: its dotted key, default the class name) and the known fields; nested
+    dataclass fields recurse; list values of tuple-typed defaults become tuples."""
+    where = where or cls.__name__
+    if not isinstance(d, dict):
+        raise TypeError(f"{where}: expected a JSON object, got {type(d).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(d) - set(fields)
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}; known: {sorted(fields)}")
+        raise UsageError(where, f"fields of {cls.__name__} ({', '.join(sorted(fields))})",
+                         f"unknown field{'s' if len(unknown) > 1 else ''} {sorted(unknown)}")
     kw = {}
     for k, v in d.items():
         f = fields[k]
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
         if dataclasses.is_dataclass(default):
-            kw[k] = config_from_dict(type(default), v)
+            kw[k] = config_from_dict(type(default), v, where=k if where == cls.__name__ else f"{where}.{k}")
         elif isinstance(default, tuple) and isinstance(v, list):
             kw[k] = tuple(v)
         else:
@@ -115,8 +141,8 @@ def apply_override(d: dict, item: str) -> None:
     must exist, except inside a dict-valued ``*overrides`` / ``*options`` field
     (``codec.overrides.image_size=32``, ``proposer.options.noise=0.05``)."""
     key, sep, raw = item.partition("=")
-    if not sep:
-        raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+    if not sep or not key:
+        raise UsageError("--set", "KEY=VALUE", repr(item))
     try:
         value = json.loads(raw)
     except json.JSONDecodeError:
@@ -124,11 +150,16 @@ def apply_override(d: dict, item: str) -> None:
     parts, node = key.split("."), d
     for i, p in enumerate(parts[:-1]):
         if not isinstance(node.get(p), dict):
-            raise ValueError(f"--set {key}: {'.'.join(parts[:i + 1])} is not a config section")
+            sections = sorted(k for k, v in node.items() if isinstance(v, dict))
+            raise UsageError(f"--set {key}", f"a config section at {'.'.join(parts[:i + 1])!r} (sections of "
+                                             f"{'.'.join(parts[:i]) or 'the config'}: {', '.join(sections) or 'none'})",
+                             "a field" if p in node else "no such key")
         node = node[p]
     free = len(parts) > 1 and parts[-2].endswith(("overrides", "options"))
     if parts[-1] not in node and not free:
-        raise ValueError(f"--set {key}: unknown field {key!r}; known: {sorted(node)}")
+        section = ".".join(parts[:-1]) or "the config"
+        raise UsageError(f"--set {key}", f"a field of {section} ({', '.join(sorted(node))})",
+                         f"unknown field {key!r}")
     node[parts[-1]] = value
 
 

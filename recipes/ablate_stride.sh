@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 18 §4's ablations at equal wall time (MINUTES of training each, default 60), every run through
+# The action_stride ablations at equal wall time (MINUTES of training each, default 60), every run through
 # recipes/reproduce_stride.sh (from scratch, same demos, every checkpoint evaluated on env seeds 0-49,
 # Full, 400 steps), then one table with Wilson intervals (recipes/report_wam.py) over the last
 # checkpoint of every run. ~9 runs x (MINUTES + ~30 min of evaluation): about 13 h at 60 minutes.

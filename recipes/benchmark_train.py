@@ -6,7 +6,7 @@ gradient clipping -> AdamW + schedule step. Printed, in one run:
 
 * windows/s of that step for the ``joint``, ``visual_auxiliary`` and ``action_only`` variants of the
   tiny preset at ``--batch`` (default 32), in bf16 and fp32;
-* the same for the **baseline**: the recipe as issue 12 measured it (``latent_group=1``, HF's
+* the same for the **baseline**: the recipe before its speed work (``latent_group=1``, HF's
   per-image vision attention, bf16 CNN branches, 128 instruction tokens, no state token), and the
   ratio of each configuration against it;
 * the flow transformer's achieved TFLOP/s in its training step (forward + backward FLOPs counted
@@ -48,7 +48,7 @@ def _train_wam():
     return load_recipe("train_wam")
 
 
-# The recipe before issue 12's speed work: every field that changed, set back.
+# The recipe before its speed work: every field that changed, set back.
 BASELINE_OVERRIDES = {
     "history_overrides": {"vision_attention": "per_image", "max_instruction_tokens": 128},
     "flow_overrides": {"latent_group": 1},
@@ -83,7 +83,7 @@ def build(tw, variant: str, *, baseline: bool, codec=None, config=None):
 
 
 def _bf16_branches(encoder) -> None:
-    """The baseline's CNN branches: under autocast (bf16 convolutions), as before issue 12."""
+    """The baseline's CNN branches: under autocast (bf16 convolutions), as before the speed work."""
     branches = encoder.branches
 
     def forward(x, r, _b=branches):
@@ -232,7 +232,7 @@ def run(args) -> dict:
               flush=True)
     base = next((r for r in rows if r["baseline"]), None)
     if base:
-        print("\nagainst the baseline (joint bf16 as issue 12 measured the recipe):")
+        print("\nagainst the baseline (joint bf16, the recipe before its speed work):")
         for r in rows:
             if not r["baseline"]:
                 print(f"  {r['variant']:17s} {r['precision']}: {r['windows_per_s'] / base['windows_per_s']:.2f}x")
@@ -259,7 +259,7 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=3, help="timed steps per configuration (after one warm-up)")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     p.add_argument("--precisions", nargs="+", default=["bf16", "fp32"], choices=["bf16", "fp32"])
-    p.add_argument("--no-baseline", action="store_true", help="skip the pre-issue-12 configuration")
+    p.add_argument("--no-baseline", action="store_true", help="skip the baseline configuration (the recipe before its speed work)")
     p.add_argument("--root", help="draw batches from this dataset's feature caches (needs --codec)")
     p.add_argument("--codec", help="codec checkpoint (with --root; default: a random tiny codec)")
     p.add_argument("--profile", action="store_true", help="print the per-op table of one joint bf16 step")

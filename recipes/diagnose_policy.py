@@ -1,4 +1,4 @@
-"""Why a trained policy fails (issue 18 §3, DESIGN §9): along the expert's path vs in closed loop.
+"""Why a trained policy fails: along the expert's path vs in closed loop.
 
 Two measurements on one env seed:
 
@@ -20,7 +20,7 @@ project's executor (``pact_rl.collectors.execution.make_executor(policy, "full",
 in ``make_batched_env``: each chunk expanded to its 16·S env commands from the last executed
 command, all executed, then replan) on the same env seed; the expert's episode of (a) is the
 reference (its actions do not depend on the proposals). The two envs are built one after the
-other, the first closed before the second exists (issue 16), and each trace counts
+other, the first closed before the second exists (a second live env froze the other's camera frames), and each trace counts
 ``frozen_frames``: steps where the joints moved but the camera frame did not (expected 0). Per step both traces keep each gripper's position (``("observation",
 "ee_pose")``: per arm xyz + quat + gripper), the joint state, the command and the stage. Reported:
 
@@ -110,19 +110,21 @@ class DiagnosePolicyConfig:
 
     def __post_init__(self):
         from pact_rl.envs import TASKS
-        from pact_rl.envs.base import VARIANTS, check_choice
+        from pact_rl.envs.base import VARIANTS
+        from pact_rl.errors import UsageError
 
-        check_choice("task", self.task, TASKS)
-        check_choice("variant", self.variant, VARIANTS)
+        for name, choices in (("task", TASKS), ("variant", VARIANTS)):
+            if getattr(self, name) not in choices:
+                raise UsageError(name, f"one of {', '.join(choices)}", getattr(self, name))
         self.bf16 = bf16_setting(self.bf16, field="bf16")
         for name, lo in (("seed", 0), ("max_steps", 1), ("steps", 1), ("stall_min_steps", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
+                raise UsageError(name, f"an int >= {lo}", v)
         for name in ("every", "threads"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-                raise ValueError(f"{name}: expected an int >= 1 or None, got {v!r}")
+                raise UsageError(name, "an int >= 1 or None", v)
         if isinstance(self.stall_eps, bool) or not isinstance(self.stall_eps, (int, float)) or not self.stall_eps > 0:
             raise ValueError(f"stall_eps: expected a positive number (rad per step), got {self.stall_eps!r}")
 
@@ -173,7 +175,7 @@ class Trace:
         images = td["observation", "image"]
         image = images[next(iter(images.keys()))].clone()
         if self._image is not None and torch.equal(image, self._image) and np.abs(state - self.state[-1]).max() > 1e-3:
-            self.frozen_frames += 1  # the joints moved, the camera frame did not (issue 16's symptom)
+            self.frozen_frames += 1  # the joints moved, the camera frame did not (the frozen-camera symptom)
         self._image = image
         self.state.append(state)
         self.ee.append(td["observation", "ee_pose"].numpy().astype(np.float64))
@@ -271,7 +273,7 @@ def run(cfg: DiagnosePolicyConfig) -> dict:
     try:
         expert, plan, decisions = teacher_forced(env, policy, cfg, every)
     finally:
-        env.close()  # before the next env is built: never two alive at once (issue 16)
+        env.close()  # before the next env is built: never two alive at once (a second live env freezes the first's camera frames)
     t_tf = time.perf_counter()
     trace, n_decisions = closed_loop(policy, cfg)
     if trace.episode_seed != expert.episode_seed:  # reset(seed=) must rebuild the same episode
@@ -424,22 +426,34 @@ def print_summary(result: dict) -> None:
           f"lift lost at step {cl['lift_lost_step']}")
 
 
-def parse_args(argv: list[str] | None = None, prog: str | None = None) -> DiagnosePolicyConfig:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    """The flags (``pact-rl diagnose-policy`` passes ``prog``): defaults in ``--help``, a bad value
+    one line (``pact_rl.cli.CommandParser``)."""
+    from pact_rl.cli import CommandParser, int_at_least
+    from pact_rl.envs.constants import VARIANTS
+    from pact_rl.envs.registry import TASKS
+
+    p = CommandParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, help="policy directory (train_wam) or shipped name")
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--task", default="transfer_cube")
-    p.add_argument("--seed", type=int, default=0, help="env seed of both episodes")
-    p.add_argument("--every", type=int, default=None, help="env steps between teacher-forced decisions "
-                                                          "(default: the policy's action_stride)")
-    p.add_argument("--max-steps", type=int, default=400)
-    p.add_argument("--variant", default="clean")
-    p.add_argument("--steps", type=int, default=10, help="Euler steps of the flow sampler")
+    p.add_argument("--out", required=True,
+                   help="output directory (diagnose_policy.json, teacher_forced.png, closed_loop.png)")
+    p.add_argument("--task", default="transfer_cube", choices=TASKS, help="the task both episodes run")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="env seed of both episodes")
+    p.add_argument("--every", type=int_at_least(1), default=None,
+                   help="env steps between teacher-forced decisions (default: the policy's action_stride)")
+    p.add_argument("--max-steps", type=int_at_least(1), default=400, help="episode step limit of both episodes")
+    p.add_argument("--variant", default="clean", choices=VARIANTS, help="the task variant of both episodes")
+    p.add_argument("--steps", type=int_at_least(1), default=10, help="Euler steps of the flow sampler")
     add_bf16_argument(p)  # auto (default) | true | false; --bf16 alone = true
     p.add_argument("--stall-eps", type=float, default=1e-3, help="rad per step below which a joint is still")
-    p.add_argument("--stall-min-steps", type=int, default=20, help="shortest stall reported (env steps)")
-    p.add_argument("--threads", type=int, default=None)
-    return DiagnosePolicyConfig(**vars(p.parse_args(argv)))
+    p.add_argument("--stall-min-steps", type=int_at_least(1), default=20, help="shortest stall reported (env steps)")
+    p.add_argument("--threads", type=int_at_least(1), default=None,
+                   help="torch CPU threads (default: torch's own choice)")
+    return p
+
+
+def parse_args(argv: list[str] | None = None, prog: str | None = None) -> DiagnosePolicyConfig:
+    return DiagnosePolicyConfig(**vars(build_parser(prog).parse_args(argv)))
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> dict:

@@ -14,6 +14,10 @@ The default config is embedded below (``DEFAULT``) and mirrored in ``recipes/eva
 ``--config FILE`` replaces it, ``--set section.key=VALUE`` (JSON values) overrides single fields.
 The reviewer (``review.*``) is used for ``"pr"`` only.
 
+An ``out`` that already holds results (``summary.json`` or a protocol's ``eval_info.json``) is
+refused before anything runs unless ``eval.overwrite``; ``config.json`` is written beside
+``summary.json`` once every protocol has run, so a failed run leaves no config without results.
+
     MUJOCO_GL=egl python recipes/evaluate.py --out runs/eval \\
         [--config recipes/evaluate.json] [--set eval.episodes=50 --set protocols='["full","pr"]']
 """
@@ -34,7 +38,7 @@ DEFAULT = {
     "protocols": ["full", "fixed12", "fixed6", "pr"],
     "eval": {"task": "transfer_cube", "episodes": 10, "seed": 0, "workers": 2, "max_steps": 400,
              "variant": "clean", "cameras": ["top"], "image_size": 96, "action_mode": "joint",
-             "instructions": "train", "record": False, "progress": True},
+             "instructions": "train", "record": False, "progress": True, "overwrite": False},
     "proposer": {"name": "scripted", "options": {"noise": 0.02, "bad_prob": 0.1, "bad_scale": 0.3}},
     "review": {"reviewer": "replay", "options": {}, "inputs": "previews", "max_resamples": 3,
                "deadline_s": 30.0},
@@ -84,8 +88,10 @@ def load_config(argv: list[str] | None = None) -> dict:
 
 # --------------------------------------------------------------------------------------- builders
 def make_eval_configs(cfg: dict) -> dict:
-    """One validated :class:`EvalConfig` per protocol (every error raised before any episode)."""
-    from pact_rl.collectors.evaluate import EvalConfig
+    """One validated :class:`EvalConfig` per protocol (every error raised before any episode, an
+    earlier run's results in ``out`` included unless ``eval.overwrite``)."""
+    from pact_rl.collectors.evaluate import EvalConfig, check_out
+    from pact_rl.errors import OutputExistsError
 
     protocols = cfg["protocols"]
     if not isinstance(protocols, list) or not protocols or len(set(protocols)) != len(protocols):
@@ -99,6 +105,10 @@ def make_eval_configs(cfg: dict) -> dict:
             proposer=cfg["proposer"]["name"], proposer_options=dict(cfg["proposer"]["options"]),
             reviewer=review.get("reviewer"), reviewer_options=dict(review.get("options", {})),
             **{k: review[k] for k in ("inputs", "max_resamples", "deadline_s") if k in review})
+        check_out(Path(configs[protocol].out), overwrite=configs[protocol].overwrite)
+    if (out / "summary.json").exists() and not cfg["eval"]["overwrite"]:
+        raise OutputExistsError("out", "a folder without an earlier evaluation (--set eval.overwrite=true "
+                                       "replaces it)", f"{out}, which holds summary.json")
     return configs
 
 
@@ -148,8 +158,6 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(argv)
     configs = make_eval_configs(cfg)
     out = Path(cfg["out"])
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg, indent=2))
     rows, seeds = [], None
     for protocol, ec in configs.items():
         info = evaluate(ec)
@@ -159,6 +167,7 @@ def main(argv: list[str] | None = None) -> dict:
         seeds = info["seeds"]
         rows.append(summary_row(protocol, info))
     summary = {"seeds": seeds, "protocols": rows}
+    write_json_atomic(out / "config.json", cfg)
     write_json_atomic(out / "summary.json", summary)
     print_table(rows)
     print(f"wrote {out / 'summary.json'}")

@@ -14,12 +14,16 @@ bf16-rounded weights move the actions on a fixed noise; whether that is "nothing
 call, made with ``--bf16``.
 
 An already shipped folder is updated in place (no re-export, the weights untouched) with
-``--update NAME``: ``--eval-info`` summaries are appended to its ``record.json`` (an entry from the
-same source file is replaced) and ``--reviewer DIR`` copies a ``recipes/train_reviewer.py`` reviewer
-(``reviewer.json`` + ``reviewer.safetensors``) into ``<name>/reviewer/``, within the size limit::
+``--update NAME``: ``--eval-info FILE`` (one) becomes the record's one evaluation — the figure
+``pact-rl pretrained list``, the README and the demo quote — and must evaluate the shipped weights
+themselves (``--proposer-option checkpoint=NAME``), not the training checkpoint they were exported
+from; ``--reviewer DIR`` copies a ``recipes/train_reviewer.py`` reviewer (``reviewer.json`` +
+``reviewer.safetensors``) into ``<name>/reviewer/``, within the size limit::
 
-    python recipes/export_pretrained.py --update tiny-transfer-cube --reviewer runs/pr/reviewer_previews/reviewer \
-        --eval-info runs/pr/table/pr_learned/eval_info.json --eval-info runs/pr/table/fixed12/eval_info.json
+    pact-rl evaluate --protocol full --proposer policy --proposer-option checkpoint=tiny-transfer-cube \
+        --episodes 100 --seed 0 --workers 2 --out runs/headline/full
+    python recipes/export_pretrained.py --update tiny-transfer-cube --eval-info runs/headline/full/eval_info.json \
+        [--reviewer runs/pr/reviewer_previews/reviewer]
 """
 
 from __future__ import annotations
@@ -40,14 +44,38 @@ CONFIG_FIELDS = ("task", "protocol", "variant", "action_mode", "cameras", "image
 
 
 def evaluation_summary(eval_info: dict, source: str | None = None) -> dict:
-    """The fields of an ``eval_info.json`` (``pact-rl evaluate``) a training record keeps."""
+    """The fields of an ``eval_info.json`` (``pact-rl evaluate``) a training record keeps: the
+    configuration, the aggregate, the seeds, the reviewer, and how it was computed (the policy's bf16
+    choice and the CPU, where the file records them)."""
     cfg, agg, seeds = eval_info.get("config", {}), eval_info.get("aggregate", {}), eval_info.get("seeds", [])
     reviewer = eval_info.get("reviewer")
-    return {**{k: cfg.get(k) for k in CONFIG_FIELDS if k in cfg}, **{k: agg.get(k) for k in EVAL_FIELDS},
-            "seeds": [min(seeds), max(seeds)] if seeds else None,
-            "action_stride": eval_info.get("action_stride", 1),
-            "reviewer": None if reviewer is None else reviewer.get("name") or reviewer.get("class"),
-            "privileged": eval_info.get("privileged"), "source": None if source is None else portable_path(source)}
+    out = {**{k: cfg.get(k) for k in CONFIG_FIELDS if k in cfg}, **{k: agg.get(k) for k in EVAL_FIELDS},
+           "seeds": [min(seeds), max(seeds)] if seeds else None,
+           "action_stride": eval_info.get("action_stride", 1),
+           "reviewer": None if reviewer is None else reviewer.get("name") or reviewer.get("class"),
+           "privileged": eval_info.get("privileged"), "source": None if source is None else portable_path(source)}
+    precision = eval_info.get("precision")
+    if isinstance(precision, dict):
+        out["precision"] = {k: precision.get(k) for k in ("bf16", "requested", "reason") if k in precision}
+    prov = eval_info.get("provenance")
+    if isinstance(prov, dict):
+        ckpt = prov.get("checkpoint") or {}
+        out["provenance"] = {"cpu": prov.get("cpu"), "torch": prov.get("torch"), "git": prov.get("git"),
+                             "date": prov.get("date"), "weights_sha256": ckpt.get("weights_sha256")}
+    return out
+
+
+def check_shipped_weights(eval_info: dict, name: str, folder: Path, source: str) -> None:
+    """Refuse an evaluation that did not run the shipped weights of ``name`` (``folder``): its
+    proposer must be ``"policy"`` with ``checkpoint`` the name or that folder."""
+    cfg = eval_info.get("config", {})
+    ckpt = (cfg.get("proposer_options") or {}).get("checkpoint")
+    ok = cfg.get("proposer") in ("policy", None) and ckpt is not None and (
+        ckpt == name or Path(recorded_path(ckpt)).resolve() == folder.resolve())
+    if not ok:
+        raise SystemExit(f"export_pretrained: error: --eval-info {source}: expected an evaluation of the shipped "
+                         f"weights (--proposer policy --proposer-option checkpoint={name}), got proposer "
+                         f"{cfg.get('proposer')!r} with checkpoint {ckpt!r}")
 
 
 def dataset_seeds(dataset: dict | None) -> dict:
@@ -76,7 +104,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", help="runs/.../checkpoints/step-X (or its policy/ folder)")
     p.add_argument("--update", metavar="NAME", default=None,
-                   help="update the shipped NAME in place: append --eval-info summaries, copy --reviewer")
+                   help="update the shipped NAME in place: --eval-info (one, of the shipped weights) becomes its evaluation; "
+                        "copy --reviewer")
     p.add_argument("--reviewer", default=None, help="--update: a train_reviewer reviewer/ folder to ship with NAME")
     p.add_argument("--name", default="tiny-transfer-cube", help="the shipped name (default: tiny-transfer-cube)")
     p.add_argument("--out-root", default=str(pretrained.PACKAGE_DIR),
@@ -104,11 +133,13 @@ def update(args) -> Path:
     folder = pretrained.path(args.update, root=args.out_root)
     record_file = folder / "record.json"
     record = json.loads(record_file.read_text())
-    evals = [e for e in (record.get("evaluation") or [])]
+    if len(args.eval_info) > 1:
+        raise SystemExit(f"export_pretrained: error: --update --eval-info: expected one evaluation (the shipped "
+                         f"record holds one figure), got {len(args.eval_info)}")
     for f in args.eval_info:
-        entry = evaluation_summary(json.loads(Path(f).read_text()), f)  # its source portable
-        evals = [e for e in evals if e.get("source") not in (entry["source"], str(Path(f).resolve()))] + [entry]
-    record["evaluation"] = evals or None
+        info = json.loads(Path(f).read_text())
+        check_shipped_weights(info, args.update, folder, f)
+        record["evaluation"] = evaluation_summary(info, f)
     if args.reviewer:
         from pact_rl.modules.learned_reviewer import load_reviewer
 
@@ -124,7 +155,7 @@ def update(args) -> Path:
     tmp = record_file.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(record, indent=2))
     tmp.replace(record_file)
-    print(f"updated {folder} ({size / 1e6:.2f} MB): {len(evals)} evaluations"
+    print(f"updated {folder} ({size / 1e6:.2f} MB)" + (f": evaluation from {args.eval_info[0]}" if args.eval_info else "")
           + (f", reviewer from {args.reviewer}" if args.reviewer else ""))
     return folder
 

@@ -1,4 +1,4 @@
-"""Forecast quality as the paper measures it (issue 12 §4): forecasts against what the proposed
+"""Forecast quality as the paper measures it: forecasts against what the proposed
 actions actually do, from the same simulator state, aligned by camera and physical time.
 
 The trained policy runs closed loop with full 16-action chunks on held-out env seeds ``seed,

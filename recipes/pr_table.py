@@ -1,4 +1,4 @@
-"""The paper's Proposal Review table on matched seeds (issue 13 §4): w/o PR (Full), Fixed-12, Fixed-6,
+"""The paper's Proposal Review table on matched seeds: w/o PR (Full), Fixed-12, Fixed-6,
 PR with the learned image-only reviewer, PR with the simulator-replay oracle (privileged: an upper
 bound), one trained policy, the same env seeds for every row.
 
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -128,7 +129,7 @@ def run_row(cfg: dict, name: str, force: bool) -> dict:
             return info
     elif src:
         raise FileNotFoundError(f"rows.{name}.from: {path} does not exist")
-    return evaluate(ec)
+    return evaluate(dataclasses.replace(ec, overwrite=True))  # decided above: a stored run is replaced
 
 
 def table_row(name: str, label: str, info: dict) -> dict:

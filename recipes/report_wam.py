@@ -1,4 +1,4 @@
-"""One table of closed-loop results of trained world–action models (issue 12 §3).
+"""One table of closed-loop results of trained world–action models.
 
 Each row is one ``pact-rl evaluate`` output (``eval_info.json``) of a ``recipes/train_wam.py``
 checkpoint, joined with that run's record: success with its 95% Wilson interval, the highest task

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issues 13/18's Proposal Review figures, one step after the other (about 2.5 h on a 2-core CPU with
+# The README's Proposal Review figures, one step after the other (about 2.5 h on a 2-core CPU with
 # nothing else running at the defaults): harvest the shipped policy's proposals, train the reviewers,
 # the review diagnostics, the PR table on matched seeds. A shorter run (the README's S=4 figures):
 #   TRAIN_EPISODES=60 HELDOUT_EPISODES=50 CONDITIONS=previews REVIEWER_MIN=6 DIAGNOSE=0 recipes/reproduce_pr.sh

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 18 §4's figures: the policy at action_stride S trained from scratch on the 50 transfer_cube
+# The README's action_stride figures: the policy at action_stride S trained from scratch on the 50 transfer_cube
 # demos, every checkpoint (one per ~10 min of training) evaluated under Full on env seeds 0-49 with a
 # 400-step budget, the curve table, Fixed-12 / Fixed-6 of the last checkpoint. About 60 min of
 # training + ~5 min per evaluation on a 2-core CPU; nothing else should run beside the training.

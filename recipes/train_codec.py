@@ -153,12 +153,14 @@ def build_parser() -> argparse.ArgumentParser:
     """The recipe's flags (``pact-rl train-codec`` configures the same parser: its name, the
     config defaults in ``--help``)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="JSON config file")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG),
+                   help="JSON config file (its keys replace the defaults listed below)")
     p.add_argument("--root", help="dataset directory (data.root)")
-    p.add_argument("--record-dir", help="without --root: record/reuse a small dataset here")
+    p.add_argument("--record-dir", help="without --root: record/reuse a small dataset here (data.record_dir)")
     p.add_argument("--out", help="run directory (checkpoints, samples, metrics)")
-    p.add_argument("--max-steps", type=int)
-    p.add_argument("--time-limit-min", type=float)
+    p.add_argument("--max-steps", type=int, help="optimizer steps in all (train.max_steps)")
+    p.add_argument("--time-limit-min", type=float,
+                   help="stop after this many minutes of training, with a checkpoint (train.time_limit_min)")
     add_bf16_argument(p, default=None, negative=True,
                       help="train.bf16: auto (bf16 only where the CPU/GPU computes it natively), true, false; "
                            "--bf16 alone = true")
@@ -176,7 +178,7 @@ def parse_config(argv=None, parser: argparse.ArgumentParser | None = None) -> tu
     a = p.parse_args(argv)
     d = config_to_dict(TrainCodecConfig())
     if a.config:
-        file_d = json.loads(Path(a.config).read_text())
+        file_d = training.load_config(a.config)
         d = config_to_dict(config_from_dict(file_d))  # validates field names
     for item in a.set:
         apply_override(d, item)

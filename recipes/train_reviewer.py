@@ -121,13 +121,15 @@ def config_to_dict(cfg: TrainReviewerConfig) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="JSON config file")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG),
+                   help="JSON config file (its keys replace the defaults listed below)")
     p.add_argument("--proposals", help="harvested proposal folder(s), comma-separated (data.proposals)")
     p.add_argument("--out", help="run directory (reviewer/, metrics.jsonl, summary.json)")
     p.add_argument("--inputs", choices=("previews", "current_only", "copied_current"),
                    help="the reviewer-input condition (inputs)")
     p.add_argument("--epochs", type=int, help="optim.epochs")
-    p.add_argument("--time-limit-min", type=float)
+    p.add_argument("--time-limit-min", type=float,
+                   help="stop after this many minutes of training (train.time_limit_min)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set optim.lr=1e-3 (repeatable)")
     return p
@@ -140,7 +142,7 @@ def parse_config(argv=None, parser: argparse.ArgumentParser | None = None) -> Tr
     a = p.parse_args(argv)
     d = config_to_dict(TrainReviewerConfig())
     if a.config:
-        d = config_to_dict(config_from_dict(json.loads(Path(a.config).read_text())))  # validates names
+        d = config_to_dict(config_from_dict(training.load_config(a.config)))  # validates names
     for item in a.set:
         training.apply_override(d, item)
     for flag, (sec, name) in {"proposals": ("data", "proposals"), "epochs": ("optim", "epochs"),

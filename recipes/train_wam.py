@@ -168,12 +168,14 @@ def build_parser() -> argparse.ArgumentParser:
     """The recipe's flags (``pact-rl train-wam`` configures the same parser: its name, the config
     defaults in ``--help``)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="JSON config file")
+    p.add_argument("--config", default=str(DEFAULT_CONFIG),
+                   help="JSON config file (its keys replace the defaults listed below)")
     p.add_argument("--root", help="dataset directory (data.root)")
     p.add_argument("--codec", help="codec checkpoint (model.codec)")
-    p.add_argument("--out", help="run directory")
-    p.add_argument("--max-steps", type=int)
-    p.add_argument("--time-limit-min", type=float)
+    p.add_argument("--out", help="run directory (checkpoints, run.json, metrics)")
+    p.add_argument("--max-steps", type=int, help="optimizer steps in all (train.max_steps)")
+    p.add_argument("--time-limit-min", type=float,
+                   help="stop after this many minutes of training, with a checkpoint (train.time_limit_min)")
     add_bf16_argument(p, default=None, negative=True,
                       help="train.bf16: auto (bf16 only where the CPU/GPU computes it natively), true, false; "
                            "--bf16 alone = true")
@@ -188,7 +190,7 @@ def parse_config(argv=None, parser: argparse.ArgumentParser | None = None) -> tu
     overrides, then the plain flags (``parser``: default :func:`build_parser`)."""
     p = parser or build_parser()
     a = p.parse_args(argv)
-    d = config_to_dict(config_from_dict(json.loads(Path(a.config).read_text())))
+    d = config_to_dict(config_from_dict(training.load_config(a.config)))
     for item in a.set:
         training.apply_override(d, item)
     for flag, (sec, name) in {"root": ("data", "root"), "codec": ("model", "codec"),
@@ -537,6 +539,9 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
                     "train_episodes": len(split.train), "val_episodes": len(split.val),
                     "codec_fingerprint": fp, "fingerprint": dataset_fingerprint(ds), "train_episode_indices": [int(e) for e in split.train],
                     "val_episode_indices": [int(e) for e in split.val]}
+    sim_meta = Path(ds.root) / "meta" / "pact_rl.json"  # pact-rl collect's env record: the task the policy learns
+    if sim_meta.is_file():
+        dataset_info["env"] = json.loads(sim_meta.read_text()).get("env")
 
     loss_module = FlowMatchingLoss(flow, cameras=cams if flow.config.variant != "action_only" else None,
                                    lambda_action=cfg.loss.lambda_action, lambda_visual=cfg.loss.lambda_visual,

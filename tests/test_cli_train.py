@@ -65,8 +65,9 @@ def test_recipe_errors_name_the_subcommand(capsys):
         main(["train-wam", "--codec", "c"])
     assert e.value.code == 2
     assert "pact-rl train-wam: error: --root DATASET is required" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="unknown field 'optim.lrr'"):  # --set reaches the recipe's parser
+    with pytest.raises(SystemExit, match="unknown field 'optim.lrr'") as e:  # --set reaches the recipe's parser
         main(["train-codec", "--root", "x", "--set", "optim.lrr=1"])
+    assert e.value.code == 2
 
 
 def test_missing_recipe_names_the_path(tmp_path, monkeypatch):

@@ -197,7 +197,7 @@ def test_eval_info_fields(tmp_path):
                     episodes=1, max_steps=4, image_size=16, out=str(tmp_path), progress=False)
     on_disk = json.loads((tmp_path / "eval_info.json").read_text())
     assert set(on_disk) == {"config", "reviewer", "privileged", "precision", "seeds", "action_stride", "wall_s",
-                            "aggregate", "episodes"}
+                            "aggregate", "episodes", "per_episode", "aggregated", "overall", "provenance"}
     assert on_disk["precision"] is None  # issue 22 §2: the proposer's bf16 choice; HoldProposer has none
     assert on_disk["privileged"] is False and on_disk["reviewer"]["class"] == "TableReviewer"
     assert set(on_disk["reviewer"]) == {"name", "class", "config", "privileged"}
@@ -254,7 +254,8 @@ def test_cli_subcommands_and_flags():
                 "--reviewer-option", "temperature=0", "--inputs", "copied_current", "--max-resamples", "2",
                 "--episodes", "50", "--seed", "0", "--workers", "4", "--cameras", "top", "--image-size", "96",
                 "--max-steps", "300", "--out", "o", "--record"])
-    assert (a["proposer_option"], a["reviewer_option"]) == ([("checkpoint", "runs/p")], [("temperature", 0)])
+    # KEY=VALUE keeps the value as typed; it is read against the factory's signature later (pact_rl.options)
+    assert (a["proposer_option"], a["reviewer_option"]) == ([("checkpoint", "runs/p")], [("temperature", "0")])
     assert (a["deadline_s"], a["timeout_s"], a["protocol"], a["record"]) == (10.0, 5.0, "pr", True)
     for protocol in ("pr", "full", "fixed12", "fixed6"):
         assert _parse(["evaluate", "--protocol", protocol, "--out", "o"])["protocol"] == protocol
@@ -262,7 +263,7 @@ def test_cli_subcommands_and_flags():
                 "--timeout-s", "3", "--reviewer-option", "drop_check=false", "--conditions", "previews",
                 "--json", "r.json"])
     assert (a["proposals_dir"], a["reviewer"], a["deadline_s"], a["timeout_s"]) == ("PROPOSALS_DIR", "replay", 9.0, 3.0)
-    assert a["reviewer_option"] == [("drop_check", False)]
+    assert a["reviewer_option"] == [("drop_check", "false")]
     assert _parse(["diagnose-review", "D", "--reviewer", "vlm"])["reviewer"] == "vlm"
 
 
@@ -308,8 +309,10 @@ def test_issue13_and_14_names():
     help_text = build_parser().format_help()
     for sub in ("harvest-proposals", "train-codec", "train-wam", "train-reviewer"):
         assert sub in help_text, sub
-    a = _parse(["harvest-proposals", "--proposer", "policy", "--proposer-option", "checkpoint=tiny-transfer-cube",
-                "--episodes", "5", "--out", "DIR"])
+    from pact_rl.cli import harvest_parser  # built when the command runs (its module needs torch)
+
+    a = vars(harvest_parser().parse_args(["--proposer", "policy", "--proposer-option", "checkpoint=tiny-transfer-cube",
+                                          "--episodes", "5", "--out", "DIR"]))
     assert (a["proposer"], a["proposer_option"], a["episodes"], a["out"]) == \
         ("policy", [("checkpoint", "tiny-transfer-cube")], 5, "DIR")
     a = _parse(["evaluate", "--protocol", "pr", "--reviewer", "learned", "--reviewer-option", "checkpoint=C",

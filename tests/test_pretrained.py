@@ -260,7 +260,10 @@ def test_shipped_tiny_transfer_cube_loads_and_acts():
     assert isinstance(td, TensorDict)
 
 
-def test_update_appends_evaluations_and_ships_a_reviewer(ckpt, tmp_path):
+def test_update_sets_the_one_evaluation_and_ships_a_reviewer(ckpt, tmp_path):
+    """--update NAME --eval-info F: F becomes the record's one evaluation, only if it ran the shipped
+    weights (checkpoint=NAME); two files, or an evaluation of another checkpoint, are refused with the
+    record unchanged."""
     import shutil
 
     from pact_rl.modules.learned_reviewer import Calibration, ReviewerNet, ReviewerNetConfig, save_reviewer
@@ -272,19 +275,37 @@ def test_update_appends_evaluations_and_ships_a_reviewer(ckpt, tmp_path):
     weights = {f.name: f.read_bytes() for f in (root / NAME).glob("*.safetensors")}
     rev = save_reviewer(tmp_path / "rev", ReviewerNet(ReviewerNetConfig(image_size=32, channels=(8, 16), width=32)),
                         Calibration(approve_threshold=0.3), inputs="previews")
-    info = {"config": {"task": "transfer_cube", "protocol": "pr"}, "seeds": [0, 1], "privileged": False,
-            "reviewer": {"name": "learned", "class": "LearnedReviewer"},
-            "aggregate": {"episodes": 2, "successes": 1, "success_rate": 0.5, "wilson_95": [0.1, 0.9]}}
-    (tmp_path / "eval_info.json").write_text(json.dumps(info))
-    for _ in range(2):  # the same source twice: one entry
-        ep.main(["--update", NAME, "--out-root", str(root), "--eval-info", str(tmp_path / "eval_info.json"),
-                 "--reviewer", str(rev)])
+
+    def write(name, successes, checkpoint):
+        info = {"config": {"task": "transfer_cube", "protocol": "pr", "proposer": "policy",
+                           "proposer_options": {"checkpoint": checkpoint, "bf16": False}},
+                "seeds": [0, 1], "privileged": False, "reviewer": {"name": "learned", "class": "LearnedReviewer"},
+                "precision": {"bf16": False, "requested": "auto", "reason": "auto: fp32 (AVX2)", "device": "cpu"},
+                "provenance": {"cpu": {"model": "AMD EPYC", "capability": "AVX2", "threads": 2}, "torch": "2.13.0",
+                               "checkpoint": {"weights_sha256": "ab" * 32}, "date": "2026-12-20T00:00:00+00:00"},
+                "aggregate": {"episodes": 2, "successes": successes, "success_rate": successes / 2,
+                              "wilson_95": [0.1, 0.9]}}
+        (tmp_path / name).write_text(json.dumps(info))
+        return str(tmp_path / name)
+
+    first, second = write("a.json", 1, NAME), write("b.json", 2, str(root / NAME))  # by name, by folder
+    ep.main(["--update", NAME, "--out-root", str(root), "--eval-info", first, "--reviewer", str(rev)])
+    ep.main(["--update", NAME, "--out-root", str(root), "--eval-info", second])
     record = pretrained.info(NAME, root=root)
-    assert len(record["evaluation"]) == 1 and record["evaluation"][0]["successes"] == 1
-    assert record["evaluation"][0]["reviewer"] == "learned"
+    assert isinstance(record["evaluation"], dict) and record["evaluation"]["successes"] == 2  # replaced, not appended
+    assert record["evaluation"]["reviewer"] == "learned"
+    assert record["evaluation"]["precision"]["bf16"] is False
+    assert record["evaluation"]["provenance"]["cpu"]["model"] == "AMD EPYC"  # which CPU computed the figure
+    assert record["evaluation"]["provenance"]["weights_sha256"] == "ab" * 32
     assert pretrained.has_reviewer(NAME, root=root)
     assert pretrained.reviewer(NAME, root=root).calibration.approve_threshold == 0.3
     assert {f.name: f.read_bytes() for f in (root / NAME).glob("*.safetensors")} == weights
+    other = write("c.json", 0, "runs/wam/checkpoints/step-00001244/policy")  # the training checkpoint: not shipped
+    with pytest.raises(SystemExit, match="expected an evaluation of the shipped weights"):
+        ep.main(["--update", NAME, "--out-root", str(root), "--eval-info", other])
+    with pytest.raises(SystemExit, match="expected one evaluation"):
+        ep.main(["--update", NAME, "--out-root", str(root), "--eval-info", first, "--eval-info", second])
+    assert pretrained.info(NAME, root=root) == record
     shutil.rmtree(tmp_path / "rev")
     (tmp_path / "rev").mkdir()
     with pytest.raises(FileNotFoundError):  # not a reviewer: nothing copied, the record unchanged

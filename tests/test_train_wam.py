@@ -98,6 +98,10 @@ def test_train_resume_and_checkpoint_records_codec_hash(train_wam, setup, tmp_pa
     meta = json.loads((ckpt / "policy" / "policy.json").read_text())
     assert meta["codec_fingerprint"] == codec_fingerprint(load_codec(setup / "codec"))
     assert meta["dataset"]["codec_fingerprint"] == meta["codec_fingerprint"]
+    assert meta["dataset"]["env"]["task"] == "transfer_cube"  # what evaluate's task check reads
+    from pact_rl.collectors.eval_info import trained_task
+
+    assert trained_task(ckpt / "policy") == "transfer_cube"
     assert (out / "train_wam" / "scalars").exists() or any(out.rglob("*.csv"))  # TorchRL CSV logger
     with pytest.raises(FileExistsError):
         train_wam.cli(_args(setup, out, "--max-steps", "4"))

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from pact_rl.data import video as V
+from pact_rl.errors import OutputExistsError
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -89,6 +90,20 @@ def _jsonable(stats: dict[str, dict[str, np.ndarray]]) -> dict:
 
 
 # --------------------------------------------------------------------------------- writer
+def check_new_dataset_dir(root: str | Path, *, field: str = "root") -> Path:
+    """``root`` as a ``Path`` when a new dataset may be written there: it does not exist, or is an
+    empty folder. Otherwise ``OutputExistsError`` (a ``FileExistsError``) naming ``field``; nothing
+    there is touched."""
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise OutputExistsError(field, "a new or empty folder for the dataset", f"{root}, which is a file")
+    if root.exists() and any(root.iterdir()):
+        n = sum(1 for _ in root.iterdir())
+        raise OutputExistsError(field, "a new or empty folder for the dataset (nothing is overwritten)",
+                                f"{root}, which holds {n} entr{'y' if n == 1 else 'ies'}")
+    return root
+
+
 class LeRobotWriter:
     """Writes episodes into a new LeRobot v3.0 dataset directory.
 
@@ -110,10 +125,7 @@ class LeRobotWriter:
                  crf: int = V.DEFAULT_CRF, gop: int = V.DEFAULT_GOP,
                  data_files_size_in_mb: int = 100, video_files_size_in_mb: int = 200,
                  chunks_size: int = 1000):
-        self.root = Path(root)
-        if self.root.exists() and any(self.root.iterdir()):
-            raise FileExistsError(f"dataset directory {self.root} exists and is not empty; "
-                                  "refusing to overwrite it")
+        self.root = check_new_dataset_dir(root)
         for name, f in features.items():
             if "/" in name:
                 raise ValueError(f"feature name {name!r} must not contain '/'")
@@ -428,7 +440,9 @@ def open_dataset(root: str | Path) -> LeRobotDataset:
     if not info_path.exists():
         if (root / "meta_data" / "info.json").exists():
             raise DatasetFormatError(f"{root} is a LeRobot v1.x dataset (meta_data/); only v3.0 is supported")
-        raise DatasetFormatError(f"not a LeRobot dataset: {info_path} is missing")
+        # one message whether the folder is missing or is not a dataset: either way there is no info.json
+        raise DatasetFormatError(f"root: expected a LeRobot v3.0 dataset folder (one with meta/info.json), "
+                                 f"got {root}, which has no meta/info.json (not a LeRobot dataset)")
     try:
         info = json.loads(info_path.read_text())
     except json.JSONDecodeError as err:

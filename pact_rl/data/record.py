@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pact_rl.data.lerobot import IMAGE_PREFIX, LeRobotDataset, LeRobotWriter
+from pact_rl.data.lerobot import IMAGE_PREFIX, LeRobotDataset, LeRobotWriter, check_new_dataset_dir
 from pact_rl.envs import CAMERAS, make_dm_env, make_expert
 from pact_rl.envs import constants as C
+from pact_rl.errors import UsageError
 
 SIM_META = "meta/pact_rl.json"
 
@@ -82,9 +83,16 @@ def collect(task: str, *, out: str | Path, episodes: int, variant: str = "clean"
     Failed episodes are discarded (and counted); at most ``max_attempts`` (default
     ``2 * episodes + 10``) seeds are tried, after which a ``RuntimeError`` reports the shortfall
     — the episodes written so far stay in a valid, finalized dataset.
+
+    Checked before anything is built or written (``pact_rl.errors.UsageError``, naming the
+    argument): ``episodes`` >= 1, ``image_size`` >= ``MIN_IMAGE_SIZE``, ``out`` new or an empty
+    folder (``OutputExistsError``; what is there stays); the task, variant, action mode and
+    cameras as ``make_dm_env`` checks them.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    for name, value, low in (("episodes", episodes, 1), ("image_size", image_size, C.MIN_IMAGE_SIZE)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise UsageError(name, f"an integer >= {low}", value)
+    check_new_dataset_dir(out, field="out")
     cameras = tuple(cameras)
     max_attempts = max_attempts or 2 * episodes + 10
     env_cfg = dict(task=task, variant=variant, action_mode=action_mode, cameras=list(cameras),

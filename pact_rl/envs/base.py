@@ -28,24 +28,16 @@ from dm_control.suite import base as suite_base
 from dm_env import specs
 
 from pact_rl.envs import constants as C
+from pact_rl.envs.constants import (ACTION_MODES, CAMERAS, INSTRUCTION_SETS, VARIANTS,  # noqa: F401 (re-exported)
+                                    check_choice)
 from pact_rl.envs.ik import BimanualIK
 from pact_rl.envs.renderer import MultiCameraRenderer
 from pact_rl.envs.scene import Arena, add_distractors, compile_physics, load_arena
-
-VARIANTS = ("clean", "randomized")
-CAMERAS = ("top", "left_wrist", "right_wrist")
-ACTION_MODES = ("joint", "ee")
-INSTRUCTION_SETS = ("train", "unseen")
 
 # Table-top extents (world frame, metres) that props may be placed in.
 TABLE_X = (-0.45, 0.45)
 TABLE_Y = (0.25, 0.85)
 TABLE_Z = 0.0
-
-
-def check_choice(field: str, value, choices) -> None:
-    if value not in choices:
-        raise ValueError(f"{field} must be one of {list(choices)}, got {value!r}")
 
 
 # Appearance randomization of the `randomized` variant.
@@ -93,8 +85,8 @@ class BimanualTask(suite_base.Task):
             check_choice("camera", cam, CAMERAS)
         if len(set(cameras)) != len(cameras):
             raise ValueError(f"cameras must not repeat, got {list(cameras)}")
-        if not isinstance(image_size, int) or isinstance(image_size, bool) or image_size < 8:
-            raise ValueError(f"image_size must be an int >= 8, got {image_size!r}")
+        if not isinstance(image_size, int) or isinstance(image_size, bool) or image_size < C.MIN_IMAGE_SIZE:
+            raise ValueError(f"image_size must be an int >= {C.MIN_IMAGE_SIZE}, got {image_size!r}")
         super().__init__(random=random)
         self.variant = variant
         self.cameras = cameras

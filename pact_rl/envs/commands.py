@@ -13,18 +13,33 @@ at a decision is the env's previous action, or at an episode's start the pose th
 in action units (joint mode: the joint state, grippers normalized as the commands are; ee mode:
 ``("observation", "ee_pose")``). :class:`LastCommand` keeps it in the observation. In ee mode the
 quaternion is interpolated linearly too (the IK target is normalized downstream).
+
+:class:`EnvRateCommands` is the expansion as a TensorDict module: after a policy it writes the
+env-rate commands under :data:`ENV_CHUNK_KEY`, the chunk key a
+:class:`~torchrl.modules.MultiStepActorWrapper` of ``16·S`` steps reads
+(``PactWAMPolicy.env_actor`` composes the two; ``pact_rl.collectors``' planners write the same key).
+
+Examples:
+    >>> import torch
+    >>> chunk = torch.tensor([[[1.0], [2.0]]])            # [B=1, H=2, A=1]: c_0 = 1, c_1 = 2
+    >>> expand_commands(chunk, torch.zeros(1, 1), 4)[0, :, 0]   # from the last command 0, S = 4
+    tensor([0.2500, 0.5000, 0.7500, 1.0000, 1.2500, 1.5000, 1.7500, 2.0000])
 """
 
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
-__all__ = ["LAST_COMMAND_KEY", "LastCommand", "expand_commands", "initial_command_key"]
+__all__ = ["LAST_COMMAND_KEY", "CHUNK_KEY", "ENV_CHUNK_KEY", "LastCommand", "EnvRateCommands", "expand_commands",
+           "initial_command_key"]
 
 LAST_COMMAND_KEY = ("observation", "last_command")
+CHUNK_KEY = ("vla_action", "chunk")          # the policy's H commands, S env steps apart: [B, H, A]
+ENV_CHUNK_KEY = ("vla_action", "env_chunk")  # the env-rate commands, one per env step: [B, H·S, A]
 
 
 def expand_commands(chunk: torch.Tensor, last: torch.Tensor, stride: int) -> torch.Tensor:
@@ -44,6 +59,40 @@ def expand_commands(chunk: torch.Tensor, last: torch.Tensor, stride: int) -> tor
     # lerp is exact at weight 1: the last env command of interval j is c_j itself
     out = torch.lerp(prev[:, :, None], chunk[:, :, None], frac[None, None, :, None])  # [B, H, S, A]
     return out.reshape(chunk.shape[0], -1, chunk.shape[2])
+
+
+class EnvRateCommands(TensorDictModuleBase):
+    """The policy's chunk expanded to env-rate commands (:func:`expand_commands`), as a module.
+
+    Contract (``B`` decisions):
+        reads  ``("vla_action", "chunk")`` float ``[B, H, A]`` and, for ``stride > 1``,
+               ``("observation", "last_command")`` ``[B, A]`` (:class:`LastCommand` on the env);
+        writes ``("vla_action", "env_chunk")`` float ``[B, H·stride, A]``.
+
+    Args:
+        stride: the policy's ``action_stride`` S (env steps per policy step).
+    """
+
+    def __init__(self, stride: int):
+        super().__init__()
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride: expected an int >= 1 (env steps per policy step), got {stride!r}")
+        self.stride = stride
+        self.in_keys = [CHUNK_KEY, *([LAST_COMMAND_KEY] if stride > 1 else [])]
+        self.out_keys = [ENV_CHUNK_KEY]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        chunk = tensordict.get(CHUNK_KEY, None)
+        if chunk is None:
+            raise KeyError(f"{CHUNK_KEY!r}: EnvRateCommands expands the policy's chunk; run it after the policy")
+        if self.stride == 1:
+            return tensordict.set(ENV_CHUNK_KEY, chunk)
+        last = tensordict.get(LAST_COMMAND_KEY, None)
+        if last is None:
+            raise KeyError(f"{LAST_COMMAND_KEY!r}: a policy with action_stride {self.stride} interpolates from "
+                           "the last executed command; add pact_rl.envs.commands.LastCommand to the env "
+                           "(PactWAMPolicy.env_transform() includes it)")
+        return tensordict.set(ENV_CHUNK_KEY, expand_commands(chunk, last.to(chunk), self.stride))
 
 
 def initial_command_key(action_mode: str) -> tuple[str, str]:

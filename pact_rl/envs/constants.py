@@ -27,6 +27,20 @@ CONTROL_DT = 0.02
 FPS = 50
 DEFAULT_MAX_STEPS = 400
 
+# The choices every env takes (``pact_rl.envs`` exports them; the task names are the registry's
+# ``TASKS``). They live here, with no mujoco import, so the command line lists them without one.
+VARIANTS = ("clean", "randomized")
+CAMERAS = ("top", "left_wrist", "right_wrist")
+ACTION_MODES = ("joint", "ee")
+INSTRUCTION_SETS = ("train", "unseen")
+MIN_IMAGE_SIZE = 8  # pixels per side of a rendered camera image
+
+
+def check_choice(field: str, value, choices) -> None:
+    """``ValueError`` naming ``field``, the choices and what came, unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{field} must be one of {list(choices)}, got {value!r}")
+
 SIDES = ("left", "right")
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 JOINT_NAMES = tuple(

@@ -1,12 +1,18 @@
-"""Task registry: name → task class and scripted-expert class (imported on first use)."""
+"""Task registry: name → task class and scripted-expert class (imported on first use).
+
+Importing this module imports no simulator: ``TASKS`` is known before any task class loads (the
+command line lists it without mujoco).
+"""
 
 from __future__ import annotations
 
 import importlib
+from typing import TYPE_CHECKING
 
-from pact_rl.envs.base import (ACTION_MODES, CAMERAS, VARIANTS, BimanualEnvironment,
-                               check_choice)
-from pact_rl.envs.constants import DEFAULT_MAX_STEPS
+from pact_rl.envs.constants import ACTION_MODES, CAMERAS, DEFAULT_MAX_STEPS, VARIANTS, check_choice
+
+if TYPE_CHECKING:
+    from pact_rl.envs.base import BimanualEnvironment
 
 _REGISTRY: dict[str, tuple[str, str]] = {
     "transfer_cube": ("pact_rl.envs.tasks.aloha:TransferCube",
@@ -57,6 +63,8 @@ def make_dm_env(task: str, *, variant: str = "clean", cameras=CAMERAS, image_siz
         cameras = (cameras,)
     for cam in cameras:
         check_choice("camera", cam, CAMERAS)
+    from pact_rl.envs.base import BimanualEnvironment
+
     cls = task_class(task)
     t = cls(variant=variant, cameras=tuple(cameras), image_size=image_size,
             action_mode=action_mode, instructions=instructions, random=seed)

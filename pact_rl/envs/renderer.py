@@ -1,4 +1,4 @@
-"""Multi-camera offscreen renderer with the fast settings of DESIGN.md §5.
+"""Multi-camera offscreen renderer with fast settings (no shadows, reflections or multisampling).
 
 All requested cameras are drawn side by side into one offscreen buffer and read back with a single
 ``mjr_readPixels``; shadows, reflections and the skybox are off, and only the visual geom groups
@@ -12,7 +12,7 @@ renderbuffers, textures) by name in whatever GL context is *current*, and every 
 its objects alike (offscreen framebuffer 1, ...). So an ``MjrContext`` must only ever be freed
 with its own GL context current: freed under another renderer's context, it deletes that
 renderer's framebuffer, whose ``mjr_readPixels`` then fails silently and hands back the last
-frame drawn, forever (issue 19 §1). :meth:`MultiCameraRenderer.close` and the garbage collector
+frame drawn, forever. :meth:`MultiCameraRenderer.close` and the garbage collector
 (a ``weakref.finalize``) both free through :func:`_free_gl`, which does it in the right context
 and restores the caller's binding.
 """

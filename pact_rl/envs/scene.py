@@ -130,7 +130,7 @@ def load_arena(*, fast_render: bool = True) -> Arena:
     """The ALOHA bimanual ViperX rig (16 position actuators) on its table, without task props.
 
     Args:
-        fast_render: apply DESIGN.md §5's render settings (no shadow map, no multisampling) and the
+        fast_render: apply the fast render settings (no shadow map, no multisampling) and the
             decimated visual twins of the arm meshes.
     """
     path = assets_dir()

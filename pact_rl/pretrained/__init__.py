@@ -30,11 +30,17 @@ digits in ``-``-separated words, and a folder counts only if it holds a ``policy
 
 Examples:
     >>> from pact_rl import pretrained
-    >>> pretrained.list()                # the shipped names; [] while none is shipped
+    >>> pretrained.list()                # the shipped names
+    ['tiny-transfer-cube']
     >>> record = pretrained.info("tiny-transfer-cube")   # train_config, dataset, commit, evaluation
+    >>> "train_config" in record and "evaluation" in record
+    True
     >>> policy = pretrained.load("tiny-transfer-cube", steps=10)   # a PactWAMPolicy
-    >>> policy.history_encoder.features.codec   # the codec (the history backend and previews' decoder)
+    >>> type(policy.history_encoder.features.codec).__name__   # the history backend and previews' decoder
+    'TiTokVAE'
     >>> reviewer = pretrained.reviewer("tiny-transfer-cube")   # its learned Proposal Review reviewer
+    >>> type(reviewer).__name__
+    'LearnedReviewer'
 """
 
 from __future__ import annotations

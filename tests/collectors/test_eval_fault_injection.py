@@ -45,7 +45,8 @@ def test_fault_injection_through_evaluate(tmp_path, monkeypatch):
                                timeout_s=CLIENT_TIMEOUT_S)
         info = evaluate(task="transfer_cube", protocol="pr", proposer=proposer, reviewer=reviewer,
                         episodes=72, workers=2, seed=0, max_steps=32, image_size=32, cameras=("top",),
-                        deadline_s=1.0, out=str(tmp_path), progress=False)
+                        deadline_s=1.0, out=str(tmp_path), progress=False,
+                        preflight=False)  # every request the server sees is a proposal's review
         n_requests = server.count
     assert n_requests >= 1000, n_requests
     assert n_requests == 4 * len(proposer.proposals)  # four reviews per proposal, none skipped

@@ -18,8 +18,8 @@ from tests.collectors.exec_helpers import HoldProposer, TableReviewer
 ev = importlib.import_module("pact_rl.collectors.evaluate")
 
 SMALL = dict(task="transfer_cube", image_size=32, max_steps=20, progress=False)
-EPISODE_KEYS = {"index", "seed", "episode_seed", "instruction", "success", "steps", "max_stage",
-                "aborted", "diverged", "exception", "termination", "recording", "decisions"}
+EPISODE_KEYS = {"index", "seed", "episode_seed", "instruction", "success", "steps", "max_stage", "sum_reward",
+                "max_reward", "aborted", "diverged", "exception", "termination", "recording", "decisions"}
 
 
 def test_same_seeds_across_protocols_and_complete_eval_info(tmp_path):
@@ -179,6 +179,9 @@ def test_noise_free_expert_succeeds_closed_loop():
     ep = info["episodes"][0]
     assert ep["success"] and ep["termination"] == "success" and ep["max_stage"] == 4
     assert 150 < ep["steps"] < 400
+    # LeRobot's fields carry the env's reward: 1 on the step that succeeds (the episode ends there)
+    assert (ep["sum_reward"], ep["max_reward"]) == (1.0, 1.0)
+    assert info["per_episode"][0]["sum_reward"] == 1.0 and info["aggregated"]["pc_success"] == 100.0
 
 
 def test_cli_evaluate(tmp_path, capsys):
@@ -240,6 +243,19 @@ def test_recipe_smoke_matched_protocols(tmp_path, capsys):
     assert "pr: ReplayReviewer(progress_required=False" in printed
     with pytest.raises(ValueError, match="unknown field 'eval.episode'"):
         recipe.main(["--out", str(tmp_path), "--set", "eval.episode=3"])
+    # the same --out again: refused before anything runs, unless eval.overwrite
+    from pact_rl.errors import OutputExistsError
+
+    stamp = (tmp_path / "summary.json").stat().st_mtime_ns
+    with pytest.raises(OutputExistsError, match=r"out: expected a folder without an earlier evaluation"):
+        recipe.main(["--out", str(tmp_path), "--set", 'protocols=["fixed6"]'])
+    assert (tmp_path / "summary.json").stat().st_mtime_ns == stamp
+    assert json.loads((tmp_path / "config.json").read_text())["eval"]["seed"] == 4  # written with the results
+    # a run that fails leaves neither a folder nor a config without results
+    with pytest.raises(ev.PreflightError):
+        recipe.main(["--out", str(tmp_path / "failed"), "--set", 'protocols=["pr"]', "--set", 'review.reviewer="vlm"',
+                     "--set", f'review.options={{"base_url": "{_refused_url()}", "model": "m", "api_key_env": null}}'])
+    assert not (tmp_path / "failed").exists()
 
 
 def test_vlm_reviewer_end_to_end_through_the_cli(tmp_path, monkeypatch):
@@ -248,7 +264,7 @@ def test_vlm_reviewer_end_to_end_through_the_cli(tmp_path, monkeypatch):
 
     def script(body, index):
         h = request_horizon(body)
-        if index == 0:  # the very first request fails at the transport level: counted, resampled
+        if index == 1:  # the first review request (after the preflight) fails: counted, resampled
             return Reply(status=503)
         return answer("approve") if h <= 8 else answer("reject", h, f"the cube slips by {h}")
 
@@ -279,7 +295,8 @@ def test_vlm_reviewer_end_to_end_through_the_cli(tmp_path, monkeypatch):
     assert first["attempts"][1]["reasons"]["12"] == "the cube slips by 12"
     assert [d["step"] for d in info["episodes"][0]["decisions"]] == [0, 8]
     assert info["aggregate"]["technical_faults"] == 1
-    assert n_requests == 4 * 3  # two proposals at step 0, one at step 8
+    assert n_requests == 1 + 4 * 3  # the preflight, two proposals at step 0, one at step 8
+    assert request_horizon(bodies[0]) == 4  # the preflight asks the h = 4 question
 
 
 def test_env_failure_is_counted_and_the_env_rebuilt(monkeypatch):
@@ -349,3 +366,155 @@ def test_eval_info_records_the_proposers_precision(tmp_path):
     assert on_disk["precision"] == info["precision"] == Bf16Hold.precision.as_dict()
     assert on_disk["precision"]["requested"] == "auto" and "CPU capability" in on_disk["precision"]["reason"]
     assert evaluate(protocol="fixed12", episodes=1, **SMALL)["precision"] is None  # the scripted proposer
+
+
+# ------------------------------------------------------------------------------ fail fast, outputs, progress
+def _no_env(*a, **k):
+    raise AssertionError("an env was built")
+
+
+def _refused_url() -> str:
+    """The base URL of a local port nothing listens on (bound, then closed: connections are refused)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return f"http://127.0.0.1:{port}/v1"
+
+
+def test_preflight_stops_a_run_whose_reviewer_cannot_answer(tmp_path, monkeypatch, capsys):
+    url = _refused_url()
+    monkeypatch.setattr(ev, "make_batched_env", _no_env)
+    with pytest.raises(ev.PreflightError, match=rf"reviewer VLMReviewer failed the preflight request sent before the "
+                                                rf"first episode: transport: cannot reach {url}/chat/completions: "
+                                                r".*--no-preflight skips this check"):
+        evaluate(protocol="pr", reviewer="vlm", reviewer_options={"base_url": url, "model": "m", "api_key_env": None},
+                 out=str(tmp_path / "run"), **SMALL)
+    assert not (tmp_path / "run").exists()  # stopped before the output folder was made
+    # a reviewer whose answer is a fault of another kind: the same stop, naming it
+    with pytest.raises(ev.PreflightError, match="reviewer TableReviewer failed .*invalid: scripted invalid"):
+        evaluate(protocol="pr", reviewer=TableReviewer({0: "invalid"}), **SMALL)  # blank frames read as proposal 0
+    # through the CLI: one line, a non-zero exit, nothing written
+    from pact_rl.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["evaluate", "--protocol", "pr", "--reviewer", "vlm", "--base-url", url, "--model", "m",
+              "--api-key-env", "", "--episodes", "1", "--out", str(tmp_path / "cli"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code not in (0, None) and len(err) == 1 and "failed the preflight request" in err[0]
+    assert not (tmp_path / "cli").exists()
+
+
+def test_preflight_sends_one_request_and_can_be_skipped():
+    for preflight, extra in ((True, 1), (False, 0)):
+        reviewer, proposer = TableReviewer({}, 16), HoldProposer()
+        evaluate(protocol="pr", proposer=proposer, reviewer=reviewer, episodes=1, preflight=preflight, **SMALL)
+        assert reviewer.requests == extra + 4 * len(proposer.proposals)
+
+
+def test_every_review_faulted_exits_non_zero_after_writing_results(tmp_path, capsys):
+    from pact_rl.cli import main
+
+    rc = main(["evaluate", "--protocol", "pr", "--reviewer", "vlm", "--base-url", _refused_url(), "--model", "m",
+               "--api-key-env", "", "--no-preflight", "--episodes", "1", "--max-steps", "8", "--image-size", "16",
+               "--cameras", "top", "--out", str(tmp_path), "--quiet"])
+    assert rc == 1
+    info = json.loads((tmp_path / "eval_info.json").read_text())
+    assert ev.all_reviews_faulted(info) and info["config"]["preflight"] is False
+    assert info["episodes"][0]["termination"] == "exception"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("pact-rl evaluate: error: every review faulted (4 technical faults)")
+
+
+def test_a_policy_evaluated_on_another_task_is_refused(monkeypatch):
+    def no_model(*a, **k):
+        raise AssertionError("the model was loaded")
+
+    monkeypatch.setattr(ev, "make_proposer", no_model)
+    policy = dict(proposer="policy", proposer_options={"checkpoint": "tiny-transfer-cube"}, protocol="full",
+                  image_size=96, max_steps=4, progress=False)
+    with pytest.raises(ev.TaskMismatch, match=r"task: expected 'transfer_cube', the task the policy tiny-transfer-cube "
+                                              r"was trained on \(--allow-task-mismatch evaluates it anyway\), got "
+                                              r"'insertion'"):
+        evaluate(task="insertion", **policy)
+    with pytest.raises(AssertionError, match="the model was loaded"):  # allowed: it goes on to load the policy
+        evaluate(task="insertion", allow_task_mismatch=True, **policy)
+    with pytest.raises(AssertionError, match="the model was loaded"):  # the task it was trained on
+        evaluate(task="transfer_cube", **policy)
+    from pact_rl.cli import main
+
+    with pytest.raises(SystemExit, match="pact-rl evaluate: error: .*task: expected 'transfer_cube', the task"):
+        main(["evaluate", "--task", "insertion", "--protocol", "full", "--proposer", "policy",
+              "--proposer-option", "checkpoint=tiny-transfer-cube", "--out", "unused", "--quiet"])
+
+
+def test_existing_results_are_refused_unless_overwrite(tmp_path, monkeypatch):
+    run = dict(protocol="full", proposer=HoldProposer(), episodes=1, out=str(tmp_path), **SMALL)
+    evaluate(**run)
+    path = tmp_path / "eval_info.json"
+    before = path.read_bytes()
+    real_env = ev.make_batched_env
+    monkeypatch.setattr(ev, "make_batched_env", _no_env)
+    from pact_rl.errors import OutputExistsError
+
+    with pytest.raises(OutputExistsError, match=r"out: expected a folder without an earlier evaluation "
+                                                r"\(--overwrite replaces it\), got .*, which holds eval_info.json"):
+        evaluate(**run)
+    assert path.read_bytes() == before
+    with pytest.raises(OutputExistsError, match=r"out: expected a directory .*eval_info.json, which is a file"):
+        evaluate(**{**run, "out": str(path)})
+    from pact_rl.cli import main
+
+    with pytest.raises(SystemExit, match="without an earlier evaluation"):
+        main(["evaluate", "--protocol", "fixed6", "--out", str(tmp_path), "--quiet"])
+    monkeypatch.setattr(ev, "make_batched_env", real_env)
+    info = evaluate(**{**run, "overwrite": True})
+    assert json.loads(path.read_text())["wall_s"] == info["wall_s"] != json.loads(before)["wall_s"]
+
+
+def test_a_failed_run_leaves_nothing_it_created(tmp_path, monkeypatch):
+    def broken_env(*a, **k):
+        raise RuntimeError("no env today")
+
+    monkeypatch.setattr(ev, "make_batched_env", broken_env)
+    fresh = tmp_path / "new" / "deeper" / "run"
+    with pytest.raises(RuntimeError, match="no env today"):
+        evaluate(protocol="full", proposer=HoldProposer(), out=str(fresh), record=True, **SMALL)
+    assert list(tmp_path.iterdir()) == []  # not even the parents it made
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "notes.txt").write_text("mine")
+    with pytest.raises(RuntimeError, match="no env today"):
+        evaluate(protocol="full", proposer=HoldProposer(), out=str(kept), record=True, **SMALL)
+    assert sorted(p.name for p in kept.iterdir()) == ["notes.txt"]  # what existed stays; no recordings/
+
+
+def test_progress_moves_per_step_and_shows_the_running_success(monkeypatch):
+    import itertools
+
+    import tqdm
+
+    seen = []  # (n, postfix) after every change of the bar
+
+    class Recording(tqdm.tqdm):
+        def update(self, n=1):
+            out = super().update(n)
+            seen.append((self.n, self.postfix))
+            return out
+
+        def set_postfix_str(self, s="", refresh=True):
+            super().set_postfix_str(s, refresh)
+            seen.append((self.n, self.postfix))
+
+    monkeypatch.setattr(tqdm, "tqdm", Recording)
+    # episode 0: its first proposal and three resamples vetoed at 4 (retry_exhausted at step 0);
+    # episode 1 runs its 10 steps
+    evaluate(protocol="pr", proposer=HoldProposer(), reviewer=TableReviewer({1: 0, 2: 0, 3: 0, 4: 0}, 16),
+             episodes=2, **{**SMALL, "max_steps": 10, "progress": True})
+    assert seen[0] == (0, "episodes 0/2")
+    i = seen.index((10, "episodes 1/2, success 0/1"))  # the aborted episode fills in the steps it did not run
+    assert all(n == 0 for n, _ in seen[:i - 1])
+    assert [n for n, _ in itertools.groupby(n for n, _ in seen[i + 1:])] == list(range(11, 21))  # step by step
+    assert seen[-1] == (20, "episodes 2/2, success 0/2")

@@ -45,3 +45,20 @@ def test_last_command_is_the_start_pose_at_reset_then_the_executed_action():
         env.close()
     with pytest.raises(ValueError, match="action_mode"):
         initial_command_key("torque")
+
+
+def test_env_rate_commands_module_writes_the_expansion_under_env_chunk():
+    from tensordict import TensorDict
+
+    from pact_rl.envs.commands import ENV_CHUNK_KEY, EnvRateCommands
+
+    chunk, last = torch.randn(2, 16, 14), torch.randn(2, 14)
+    td = TensorDict({("vla_action", "chunk"): chunk, LAST_COMMAND_KEY: last}, batch_size=[2])
+    module = EnvRateCommands(4)
+    assert module.in_keys == [("vla_action", "chunk"), LAST_COMMAND_KEY] and module.out_keys == [ENV_CHUNK_KEY]
+    assert torch.equal(module(td)[ENV_CHUNK_KEY], expand_commands(chunk, last, 4))
+    assert EnvRateCommands(1).in_keys == [("vla_action", "chunk")]  # S = 1 needs no last command
+    with pytest.raises(KeyError, match="last_command.*LastCommand"):
+        module(TensorDict({("vla_action", "chunk"): chunk}, batch_size=[2]))
+    with pytest.raises(ValueError, match="stride: expected an int >= 1"):
+        EnvRateCommands(0)

@@ -156,3 +156,97 @@ def test_history_buffer_pads_with_the_first_frame(num_frames):
     assert td.get(HISTORY)[:, :, 2, 0, 0].tolist() == frames.tolist()  # the step of each buffered frame
     assert torch.equal(td.get(HISTORY), td.get(IMAGE)[torch.from_numpy(frames)])  # the frames themselves
     assert pad.any() == (num_frames > 1)
+
+
+# ----------------------------------------------------------------------- the shipped policy as a TorchRL actor
+SHIPPED = "tiny-transfer-cube"
+
+
+@pytest.fixture(scope="module")
+def shipped_policy():
+    from pact_rl.modules.actor import load_policy
+
+    return load_policy(SHIPPED, generator=torch.Generator().manual_seed(0))
+
+
+def test_load_policy_accepts_a_shipped_name_and_its_folder(shipped_policy):
+    from pact_rl import pretrained
+    from pact_rl.modules.actor import PactWAMPolicy, load_policy
+
+    assert isinstance(shipped_policy, PactWAMPolicy)
+    assert shipped_policy.action_stride == 4 and shipped_policy.cameras == ("top",)
+    assert shipped_policy.metadata == pretrained.policy_info(SHIPPED)  # the shipped folder's policy.json
+    by_folder = load_policy(pretrained.path(SHIPPED))
+    assert torch.equal(next(by_folder.parameters()), next(shipped_policy.parameters()))
+
+
+def test_load_policy_refuses_an_unknown_name_listing_the_shipped_ones(tmp_path):
+    from pact_rl import pretrained
+    from pact_rl.modules.actor import load_policy
+
+    with pytest.raises(FileNotFoundError,
+                       match=r"'tiny-transfer-cub'.*no such directory.*shipped: .*tiny-transfer-cube"):
+        load_policy("tiny-transfer-cub")
+    with pytest.raises(pretrained.CheckpointNotFound, match="shipped: "):
+        load_policy(tmp_path / "missing")
+    with pytest.raises(FileNotFoundError, match="policy.json not found"):  # a folder that is not a checkpoint
+        load_policy(tmp_path)
+
+
+def test_env_actor_protocols_replan_after_their_prefix_at_the_policy_stride(shipped_policy):
+    from torchrl.modules import MultiStepActorWrapper
+
+    from pact_rl.collectors import planner
+    from pact_rl.envs import commands
+    from pact_rl.modules.actor import FIXED_PREFIX
+
+    assert FIXED_PREFIX == planner.PROTOCOL_HORIZON  # the one table pact_rl.modules cannot import
+    assert (commands.ENV_CHUNK_KEY, commands.CHUNK_KEY) == (planner.ENV_CHUNK_KEY, planner.CHUNK_KEY)
+    for protocol, prefix in FIXED_PREFIX.items():
+        actor = shipped_policy.env_actor(protocol)
+        assert isinstance(actor, MultiStepActorWrapper)
+        assert (actor.n_steps, actor.replan_interval) == (16 * 4, prefix * 4)
+        assert actor.chunk_keys == [("vla_action", "env_chunk")] and actor.action_keys == ["action"]
+    with pytest.raises(ValueError,
+                       match=r"protocol: expected one of \['full', 'fixed12', 'fixed6'\], got 'pr'.*make_executor"):
+        shipped_policy.env_actor("pr")
+
+
+def test_env_actor_runs_one_chunk_as_64_stride_correct_commands_equal_to_the_executors(shipped_policy):
+    """The shipped S = 4 policy through ``env_actor("full")`` in a plain TorchRL rollout: one decision
+    over 64 env steps; command 4j+3 is c_j, the steps between move linearly from c_{j-1} (so no step
+    jumps more than a quarter of |c_j - c_{j-1}|), and the 64 commands are the executor's
+    ``("vla_action", "env_chunk")`` for the same noise and seed."""
+    from torchrl.envs import SerialEnv, TransformedEnv
+
+    from pact_rl.collectors.execution import make_batched_env, make_executor
+    from pact_rl.envs import make_env
+
+    policy = shipped_policy
+    env = TransformedEnv(SerialEnv(1, lambda: make_env("transfer_cube", cameras=("top",), image_size=96, seed=0)),
+                         policy.env_transform())
+    calls = []
+    hook = policy.register_forward_hook(lambda *_: calls.append(1))
+    try:
+        policy.sampler.generator.manual_seed(0)
+        td = env.rollout(64, policy.env_actor("full"))
+    finally:
+        hook.remove()
+        env.close()
+    assert len(calls) == 1 and td["counter"][0, :, 0].tolist() == list(range(1, 65))
+    actions, start = td["action"][0], td["observation", "last_command"][0, 0]  # [64, 14]; the start pose
+    chunk = td["vla_action", "chunk"][0, 0]  # [16, 14], the decision's policy-rate commands
+    assert torch.equal(actions[3::4], chunk)  # u_{4j+3} = c_j
+    jumps = torch.diff(torch.cat([start[None], actions]), dim=0).abs()  # [64, 14]
+    per_interval = torch.diff(torch.cat([start[None], chunk]), dim=0).abs() / 4  # |c_j - c_{j-1}| / S
+    assert (jumps <= per_interval.repeat_interleave(4, 0) + 1e-6).all()
+    assert torch.equal(td["action"][0], td["vla_action", "env_chunk"][0, 0])  # one cached command per step
+
+    batched = make_batched_env("transfer_cube", 1, cameras=("top",), image_size=96, seed=0,
+                               history=policy.history_spec)
+    try:
+        policy.sampler.generator.manual_seed(0)
+        ex = batched.rollout(1, make_executor(policy, "full", action_dim=14))
+    finally:
+        batched.close()
+    assert torch.equal(ex["vla_action", "env_chunk"][0, 0], actions)

@@ -71,13 +71,15 @@ def interpolate(traj: list[Waypoint], t: int) -> tuple[np.ndarray, np.ndarray, f
 class ScriptedExpert(abc.ABC):
     """Base class; ``expert(env)`` is bound to one ``BimanualEnvironment``.
 
-    Usage::
-
-        env = make_dm_env("transfer_cube", action_mode="ee", seed=0)
-        expert = make_expert(env)
-        ts = env.reset()
-        while not ts.last():
-            ts = env.step(expert.act(ts))
+    Examples:
+        >>> from pact_rl.envs import make_dm_env, make_expert
+        >>> env = make_dm_env("transfer_cube", action_mode="ee", cameras=("top",), image_size=32, seed=0)
+        >>> expert = make_expert(env)
+        >>> ts = env.reset()
+        >>> while not ts.last():
+        ...     ts = env.step(expert.act(ts))
+        >>> bool(ts.observation["success"]), ts.reward   # the task's stage is the raw env's reward
+        (True, 4.0)
     """
 
     def __init__(self, env):
