@@ -354,7 +354,7 @@ def make_expert_proposals(task: str, out_dir, *, n: int, seed: int = 0, noise_st
 def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
     """Register ``diagnose-review`` on an ``argparse`` subparsers object."""
     from pact_rl.cli import _option  # KEY=VALUE, read against the reviewer's signature, as ``pact-rl evaluate``
-    from pact_rl.cli import API_KEY_ENV_HELP, INPUTS_HELP, add_json_argument, api_key_env
+    from pact_rl.cli import INPUTS_HELP, add_json_argument, add_vlm_arguments
 
     what = "FA/FR of a reviewer on saved proposals with replay labels, per reviewer-input condition"
     p = sub.add_parser("diagnose-review", help=what,
@@ -367,11 +367,7 @@ def add_diagnose_review_parser(sub) -> argparse.ArgumentParser:
                         "vision-language model server) or learned: --reviewer-option checkpoint=PATH; a PATH "
                         "with '{inputs}' names one reviewer per input condition (each trained on that input), e.g. "
                         "checkpoint=runs/pr/reviewer_{inputs}/reviewer")
-    p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root, e.g. http://127.0.0.1:8000/v1")
-    p.add_argument("--model", default=None, help="vlm: the model name the server serves")
-    p.add_argument("--api-key-env", default="OPENAI_API_KEY", type=api_key_env, help=API_KEY_ENV_HELP)
-    p.add_argument("--timeout-s", type=float, default=None,
-                   help="vlm: socket timeout of one request, at most --deadline-s (default: the deadline)")
+    add_vlm_arguments(p)
     p.add_argument("--deadline-s", type=float, default=120.0,
                    help="deadline of each review request, from when it starts (seconds)")
     p.add_argument("--reviewer-option", type=_option, action="append", metavar="KEY=VALUE",

@@ -179,6 +179,17 @@ API_KEY_ENV_HELP = (f"vlm: the environment variable holding the API key (read on
                     f"{NO_API_KEY} for a server that needs no key")
 
 
+def add_vlm_arguments(p: argparse.ArgumentParser) -> None:
+    """The VLM reviewer's flags ``evaluate`` and ``diagnose-review`` share: the server, the model,
+    the API key's variable and the socket timeout (checked against ``--deadline-s`` by
+    :func:`check_timeouts`)."""
+    p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root, e.g. http://127.0.0.1:8000/v1")
+    p.add_argument("--model", default=None, help="vlm: the model name the server serves")
+    p.add_argument("--api-key-env", default="OPENAI_API_KEY", type=api_key_env, help=API_KEY_ENV_HELP)
+    p.add_argument("--timeout-s", type=float, default=None,
+                   help="vlm: socket timeout of one request, at most --deadline-s (default: the deadline)")
+
+
 def add_json_argument(p: argparse.ArgumentParser, what: str) -> None:
     """``--json [FILE]``, the same in every subcommand: ``what`` as JSON, printed to stdout in place
     of the table (no FILE), or written to FILE beside the table. The value lands as ``True`` or the
@@ -814,11 +825,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "privileged), vlm (an OpenAI-compatible vision-language model server), learned (a "
                         "trained reviewer: --reviewer-option checkpoint=PATH or a shipped policy name, "
                         "tiny-transfer-cube), none (the fixed-prefix protocols)")
-    p.add_argument("--base-url", default=None, help="vlm: OpenAI-compatible API root, e.g. http://127.0.0.1:8000/v1")
-    p.add_argument("--model", default=None, help="vlm: the model name the server serves")
-    p.add_argument("--api-key-env", default="OPENAI_API_KEY", type=api_key_env, help=API_KEY_ENV_HELP)
-    p.add_argument("--timeout-s", type=float, default=None,
-                   help="vlm: socket timeout of one request, at most --deadline-s (default: the deadline)")
+    add_vlm_arguments(p)
     p.add_argument("--reviewer-option", type=_option, action="append", metavar="KEY=VALUE",
                    help="reviewer argument, read as its parameter's type, repeatable, e.g. token_field=max_tokens "
                         "temperature=0 max_tokens=4096 for vlm")
