@@ -42,16 +42,15 @@ from tensordict.nn import TensorDictModuleBase
 
 from pact_rl.collectors.controller import CHECKPOINTS, PROTOCOL_HORIZON, PROTOCOLS
 from pact_rl.collectors.proposers import ATTEMPT_KEY, CHUNK_KEY, HORIZON, forecast_key
-from pact_rl.envs.commands import LAST_COMMAND_KEY, expand_commands
+from pact_rl.envs.commands import ENV_CHUNK_KEY, LAST_COMMAND_KEY, expand_commands
 
 __all__ = ["PROTOCOLS", "PROTOCOL_HORIZON", "CHUNK_KEYS", "ENV_CHUNK_KEY", "STATUS_CODES", "Attempt", "Decision",
            "DecisionLog", "FixedHorizonPlanner", "ProposalReviewPlanner"]
 
 STATUS_CODES = {None: 0, "A": 1, "R": 2, "U": 3}
 
-# the env-rate commands the executor caches and emits one per env step as "action" (the proposer's
-# 16 policy-rate commands stay under CHUNK_KEY, ("vla_action", "chunk"))
-ENV_CHUNK_KEY = ("vla_action", "env_chunk")
+# ENV_CHUNK_KEY (pact_rl.envs.commands): the env-rate commands the executor caches and emits one per
+# env step as "action" (the proposer's 16 policy-rate commands stay under CHUNK_KEY)
 CHUNK_KEYS = (
     ENV_CHUNK_KEY,
     "approved_k_chunk",

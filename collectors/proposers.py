@@ -30,12 +30,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from pact_rl.envs.base import ACTION_MODES, CAMERAS, VARIANTS, check_choice
+from pact_rl.envs.commands import CHUNK_KEY  # the policy-rate chunk every proposer writes
 from pact_rl.options import check_options, forwards_to
 
 __all__ = ["CHUNK_KEY", "ATTEMPT_KEY", "forecast_key", "ScriptedNoisyProposer", "PROPOSERS",
            "register_proposer", "make_proposer"]
 
-CHUNK_KEY = ("vla_action", "chunk")
 ATTEMPT_KEY = ("pr", "attempt")
 # what evaluate passes every proposer factory besides seed and the proposer's own options
 ENV_CONFIG_KEYS = ("task", "variant", "cameras", "image_size", "action_mode", "instructions", "max_steps")
