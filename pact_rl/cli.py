@@ -725,7 +725,10 @@ def build_parser() -> argparse.ArgumentParser:
     """Every subcommand's parser. Imports no torch, mujoco, dm_control or torchrl: the choices come
     from light constants modules, and the commands whose parsers need those (train-*,
     diagnose-policy, harvest-proposals) build theirs when they run."""
-    parser = CommandParser(prog="pact-rl", description=__doc__.split("\n\n")[0])
+    parser = CommandParser(prog="pact-rl", description=(
+        "PACT-WAM on TorchRL: the demo, scripted experts, LeRobot datasets, training, closed-loop "
+        "evaluation with Proposal Review, diagnostics. `pact-rl COMMAND --help` lists a command's flags "
+        "and defaults."))
     parser.add_argument("--debug", action="store_true",
                         help=f"a user error shows its traceback instead of one line (also {DEBUG_ENV_VAR}=1; "
                              f"accepted anywhere on the command line)")
