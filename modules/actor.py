@@ -60,6 +60,7 @@ from pact_rl.data.normalizers import Normalizer
 from pact_rl.envs.commands import ENV_CHUNK_KEY, EnvRateCommands, LastCommand, initial_command_key
 from pact_rl.modules.codec import CodecDecoder, TiTokVAE, codec_fingerprint, load_codec
 from pact_rl.modules.flow import JointFlowSampler, load_flow
+from pact_rl.modules.flow_sampler import check_temperature
 from pact_rl.modules.history import HistoryEncoder, load_history_encoder
 from pact_rl.options import Option
 from pact_rl.precision import Bf16Choice, bf16_setting, resolve_bf16
@@ -209,6 +210,11 @@ class PactWAMPolicy(TensorDictSequential):
         self.bf16 = bf16
         self.metadata = dict(metadata or {})
         self.decodes_previews = joint and codec is not None
+
+    @property
+    def sampler(self) -> JointFlowSampler:
+        """The joint flow sampler (its ``steps`` and ``temperature`` τ can be set in place)."""
+        return self.module[1]
 
     @property
     def bf16(self) -> bool:
@@ -422,9 +428,11 @@ def assemble_policy(meta: dict, encoder: HistoryEncoder, flow, codec: TiTokVAE |
 def policy_proposer(task: str, *, checkpoint: Annotated[str, Option(example="tiny-transfer-cube")],
                     cameras=("top",), image_size: int = 96, action_mode: str = "joint", seed: int = 0,
                     steps: int = 10, bf16: Annotated[bool | str | None, Option(parse=bf16_setting)] = "auto",
+                    temperature: float = 1.0,
                     variant: str = "clean", instructions: str = "train", max_steps: int | None = None) -> PactWAMPolicy:
     """Proposer factory of a trained policy for ``pact_rl.collectors.evaluate`` (registered there as
-    ``"policy"``; options ``checkpoint``, ``steps``, ``bf16``; ``variant``, ``instructions`` and
+    ``"policy"``; options ``checkpoint``, ``steps``, ``bf16``, ``temperature`` (the sampler's τ: starting
+    noise ``N(0, τ²)``, default 1; recorded with the run's ``proposer_options``); ``variant``, ``instructions`` and
     ``max_steps`` are the env configuration every proposer is given, unused here). Its signature is
     what ``--proposer-option`` is checked against (:mod:`pact_rl.options`).
 
@@ -439,10 +447,12 @@ def policy_proposer(task: str, *, checkpoint: Annotated[str, Option(example="tin
     from pact_rl import pretrained
 
     precision = resolve_bf16(bf16, "cpu", field="proposer option bf16")  # a bad value fails before loading
+    temperature = check_temperature(temperature, "proposer option temperature")
     gen = torch.Generator().manual_seed(int(seed))
     root = pretrained.resolve(checkpoint)
     load = pretrained.load if pretrained.is_shipped(root) else load_policy
     policy = load(root, steps=steps, bf16=precision, generator=gen)
+    policy.sampler.temperature = temperature
     missing = [c for c in policy.cameras if c not in tuple(cameras)]
     if missing:
         raise ValueError(f"cameras: the policy at {checkpoint} reads cameras {list(policy.cameras)}; the "

@@ -13,6 +13,7 @@ cam)``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
@@ -72,6 +73,13 @@ def _check_normalizer(normalizer, dim: int, name: str) -> Normalizer | None:
     return normalizer
 
 
+def check_temperature(value, field: str = "temperature") -> float:
+    """τ as a float: a positive finite number (the starting noise's std), else ``ValueError``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{field}: expected a positive finite number (the noise std τ), got {value!r}")
+    return float(value)
+
+
 class JointFlowSampler(TensorDictModuleBase):
     """Samples an action chunk (and, for ``joint``, per-camera latent forecasts) given a context.
 
@@ -109,6 +117,9 @@ class JointFlowSampler(TensorDictModuleBase):
         reuse_context_kv: compute the context keys/values once per call and reuse them in every
             step (default). ``False`` recomputes them at each step (the same answer, for benchmarks).
         generator: a ``torch.Generator`` on the context's device for reproducible noise, or ``None``.
+        temperature: τ, the spread of the starting noise: ``X^0 ~ N(0, τ²)`` (default 1, the
+            training distribution; settable later, ``sampler.temperature = 0.5``). Noise passed in
+            explicitly is used as given: it is ``X^0`` itself, τ included.
 
     Examples:
         >>> import torch
@@ -134,7 +145,8 @@ class JointFlowSampler(TensorDictModuleBase):
     def __init__(self, flow: FlowTransformer, *, cameras: Sequence[str] | None = None,
                  action_normalizer: Normalizer | None = None,
                  latent_normalizer: Normalizer | Mapping[str, Normalizer] | None = None,
-                 steps: int = 10, reuse_context_kv: bool = True, generator: torch.Generator | None = None):
+                 steps: int = 10, reuse_context_kv: bool = True, generator: torch.Generator | None = None,
+                 temperature: float = 1.0):
         super().__init__()
         if not isinstance(flow, FlowTransformer):
             raise TypeError(f"flow: expected a FlowTransformer, got {type(flow).__name__}")
@@ -148,6 +160,7 @@ class JointFlowSampler(TensorDictModuleBase):
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator: expected a torch.Generator or None, got {type(generator).__name__}")
         self.generator = generator
+        self.temperature = temperature
         self.action_normalizer = _check_normalizer(action_normalizer, cfg.action_dim, "action_normalizer")
         self.joint = cfg.variant == "joint"
         if isinstance(latent_normalizer, Mapping):
@@ -163,6 +176,15 @@ class JointFlowSampler(TensorDictModuleBase):
         self.out_keys = [self.action_chunk_key] + (
             [join_key(self.forecast_latents_key, c) for c in self.cameras] if self.joint else [])
 
+    @property
+    def temperature(self) -> float:
+        """τ: the starting noise is ``N(0, τ²)`` (1: the distribution the flow was trained from)."""
+        return self._temperature
+
+    @temperature.setter
+    def temperature(self, value: float) -> None:
+        self._temperature = check_temperature(value)
+
     def noise_shapes(self, batch: int) -> tuple[tuple[int, ...], ...]:
         """Shapes of the starting noise of ``batch`` proposals: actions, then (``joint``) latents."""
         cfg = self.flow.config
@@ -176,7 +198,10 @@ class JointFlowSampler(TensorDictModuleBase):
         """The starting noise ``X^0`` a call draws: actions first, then latents (so a seeded
         generator fixes both), from ``generator`` (default the sampler's own)."""
         generator = self.generator if generator is None else generator
-        return tuple(torch.randn(*s, generator=generator, device=device) for s in self.noise_shapes(batch))
+        noise = tuple(torch.randn(*s, generator=generator, device=device) for s in self.noise_shapes(batch))
+        if self._temperature != 1.0:  # τ = 1 leaves the draws bit for bit as they were
+            noise = tuple(n * self._temperature for n in noise)
+        return noise
 
     def _check_noise(self, noise, batch: int) -> tuple[torch.Tensor, ...]:
         want = self.noise_shapes(batch)

@@ -817,7 +817,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="proposer factory argument, read as its parameter's type (bools: true/false/yes/no/1/0), "
                         "repeatable; an unknown key is refused; policy: "
                         "checkpoint=PATH or a shipped name (pact-rl pretrained list), bf16=auto|true|false "
-                        "(default auto: bf16 only where the CPU computes it natively)")
+                        "(default auto: bf16 only where the CPU computes it natively), steps=N (Euler steps, 10), "
+                        "temperature=T (the sampler's starting noise N(0, T^2), 1)")
     p.add_argument("--noise", type=float, default=0.02,
                    help="scripted: std of the Gaussian noise added to every expert action")
     p.add_argument("--bad-prob", type=float, default=0.0,

@@ -313,6 +313,22 @@ def test_update_sets_the_one_evaluation_and_ships_a_reviewer(ckpt, tmp_path):
     assert pretrained.info(NAME, root=root) == record
 
 
+def test_policy_proposer_temperature_option(ckpt):
+    """--proposer-option temperature=T sets the sampler's τ (read as a float against the signature);
+    a non-positive τ is refused before anything loads."""
+    from pact_rl.collectors.proposers import check_proposer_options
+    from pact_rl.modules.actor import policy_proposer
+
+    path = str(ckpt / "policy")
+    options = check_proposer_options("policy", {"checkpoint": path, "temperature": "0.5"}, what="--proposer-option")
+    assert options["temperature"] == 0.5
+    policy = policy_proposer("transfer_cube", image_size=32, steps=2, bf16=False, **options)
+    assert policy.sampler.temperature == 0.5
+    assert policy_proposer("transfer_cube", checkpoint=path, image_size=32, steps=2).sampler.temperature == 1.0
+    with pytest.raises(ValueError, match="proposer option temperature: expected a positive finite number"):
+        policy_proposer("transfer_cube", checkpoint=str(ckpt / "missing"), image_size=32, temperature=0)
+
+
 def test_policy_proposer_bf16_option(ckpt, shipped):
     """--proposer-option bf16=false|true|auto: a string "false" is fp32 (it once turned bf16 on), auto is
     the precision rule's choice; anything else is refused before loading. load / load_policy take "auto"."""

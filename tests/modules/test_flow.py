@@ -392,6 +392,30 @@ def test_sampler_takes_recorded_noise():
         sampler.sample(hidden, mask, noise=(noise[0], noise[1][:, :2]))
 
 
+def test_sampler_temperature_scales_the_starting_noise():
+    """τ: X^0 ~ N(0, τ²) — the draw at τ is exactly τ times the τ = 1 draw of the same generator state (so
+    τ = 1 leaves every draw as it was), the sample is the one integrated from that noise, and a
+    non-positive or non-finite τ is refused naming the field."""
+    flow = small_model().eval()
+    hidden, mask = context(2, flow.config)
+    sampler = JointFlowSampler(flow, cameras=CAMS)
+    base = sampler.draw_noise(2, torch.Generator().manual_seed(3))
+    assert sampler.temperature == 1.0
+    sampler.temperature = 0.5
+    half = sampler.draw_noise(2, torch.Generator().manual_seed(3))
+    for a, b in zip(base, half):
+        assert torch.equal(b, a * 0.5)
+    with torch.no_grad():
+        drawn = sampler.sample(hidden, mask, generator=torch.Generator().manual_seed(3))
+        given = sampler.sample(hidden, mask, noise=half)  # explicit noise is X^0 as given: τ is not applied again
+    assert torch.equal(drawn[0], given[0]) and torch.equal(drawn[1], given[1])
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "0.5"):
+        with pytest.raises(ValueError, match=r"temperature: expected a positive finite number"):
+            sampler.temperature = bad
+    with pytest.raises(ValueError, match=r"temperature: expected a positive finite number"):
+        JointFlowSampler(flow, cameras=CAMS, temperature=0)
+
+
 @pytest.mark.parametrize("variant", ["visual_auxiliary", "action_only"])
 def test_sampler_skips_visual_positions(variant):
     """visual_auxiliary / action_only integrate actions only; for visual_auxiliary that equals integrating the
