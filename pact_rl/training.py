@@ -23,7 +23,7 @@ from pact_rl.errors import UsageError
 __all__ = ["load_config", "config_from_dict", "apply_override", "warmup_cosine", "autocast", "resolve_precision",
            "checkpoint_dir",
            "latest_checkpoint", "commit_checkpoint", "RECORD_BASE", "portable_path", "recorded_path",
-           "portable_command", "portable_record", "machine_record"]
+           "portable_command", "portable_record", "machine_record", "add_budget_arguments"]
 
 
 # ----------------------------------------------------------------------------------------- records
@@ -250,3 +250,17 @@ def commit_checkpoint(out: str | Path, step: int, write, keep: int) -> Path:
     for p in old[: max(0, len(old) - max(1, keep))]:
         shutil.rmtree(p, ignore_errors=True)
     return final
+
+
+def add_budget_arguments(p) -> None:
+    """The flags every training recipe shares for its budget and precision: ``--max-steps``
+    (``train.max_steps``), ``--time-limit-min`` (``train.time_limit_min``) and ``--bf16
+    [auto|true|false]`` / ``--no-bf16`` (``train.bf16``); each ``None`` unless given (the config's value)."""
+    from pact_rl.precision import add_bf16_argument
+
+    p.add_argument("--max-steps", type=int, help="optimizer steps in all (train.max_steps)")
+    p.add_argument("--time-limit-min", type=float,
+                   help="stop after this many minutes of training, with a checkpoint (train.time_limit_min)")
+    add_bf16_argument(p, default=None, negative=True,
+                      help="train.bf16: auto (bf16 only where the CPU/GPU computes it natively), true, false; "
+                           "--bf16 alone = true")

@@ -51,7 +51,7 @@ import torch
 import torch.nn.functional as F
 
 from pact_rl import training
-from pact_rl.precision import add_bf16_argument, bf16_setting
+from pact_rl.precision import bf16_setting
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".json")
 
@@ -158,12 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", help="dataset directory (data.root)")
     p.add_argument("--record-dir", help="without --root: record/reuse a small dataset here (data.record_dir)")
     p.add_argument("--out", help="run directory (checkpoints, samples, metrics)")
-    p.add_argument("--max-steps", type=int, help="optimizer steps in all (train.max_steps)")
-    p.add_argument("--time-limit-min", type=float,
-                   help="stop after this many minutes of training, with a checkpoint (train.time_limit_min)")
-    add_bf16_argument(p, default=None, negative=True,
-                      help="train.bf16: auto (bf16 only where the CPU/GPU computes it natively), true, false; "
-                           "--bf16 alone = true")
+    training.add_budget_arguments(p)  # --max-steps, --time-limit-min, --bf16
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set optim.lr=1e-3 (repeatable)")
