@@ -10,7 +10,7 @@ Flow time: ``s = 0`` is noise, ``s = 1`` is data.
 """
 
 from .flow_layout import VARIANTS, PositionLayout, attention_mask, position_layout
-from .flow_loss import FlowMatchingLoss
+from .flow_loss import TIME_SAMPLING, FlowMatchingLoss, sample_flow_time
 from .flow_model import ContextKV, FlowConfig, FlowTransformer, flow_fingerprint, load_flow, save_flow
 from .flow_sampler import JointFlowSampler, euler_integrate
 
@@ -26,6 +26,8 @@ __all__ = [
     "load_flow",
     "flow_fingerprint",
     "FlowMatchingLoss",
+    "TIME_SAMPLING",
+    "sample_flow_time",
     "euler_integrate",
     "JointFlowSampler",
 ]

@@ -23,7 +23,7 @@ from torchrl.objectives import LossModule
 
 from .flow_model import FlowTransformer
 
-__all__ = ["FlowMatchingLoss", "check_cameras", "join_key"]
+__all__ = ["FlowMatchingLoss", "TIME_SAMPLING", "sample_flow_time", "check_cameras", "join_key"]
 
 
 def join_key(prefix: NestedKey, name: str) -> tuple[str, ...]:
@@ -89,6 +89,24 @@ def _mean(err: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
     return (sq * w).sum() / n.clamp_min(1.0)
 
 
+TIME_SAMPLING = ("uniform", "logit_normal", "beta")
+
+
+def sample_flow_time(n: int, kind: str = "uniform", *, generator: torch.Generator | None = None,
+                     device=None) -> torch.Tensor:
+    """``n`` flow times in [0, 1] (0 = noise, 1 = data) drawn by ``kind`` (see
+    :class:`FlowMatchingLoss`'s ``time_sampling``), with ``generator`` (one uniform or normal draw
+    per time, so a seeded generator gives the same times)."""
+    if kind == "uniform":
+        return torch.rand(n, generator=generator, device=device)
+    if kind == "logit_normal":
+        return torch.sigmoid(torch.randn(n, generator=generator, device=device))
+    if kind == "beta":  # τ ~ Beta(1.5, 1) by its inverse CDF τ = U^(1/1.5); s = 0.999 (1 - τ)
+        u = torch.rand(n, generator=generator, device=device)
+        return 0.999 * (1.0 - u.pow(1.0 / 1.5))
+    raise ValueError(f"time_sampling: expected one of {', '.join(TIME_SAMPLING)}, got {kind!r}")
+
+
 class FlowMatchingLoss(LossModule):
     """Linear-path conditional flow matching for :class:`~pact_rl.modules.flow.FlowTransformer`.
 
@@ -119,6 +137,10 @@ class FlowMatchingLoss(LossModule):
         mask_padding: leave the pairs flagged by ``pad_mask`` out of both terms (each modality's
             mean runs over the real pairs' entries); ``False`` (default) learns them, i.e. the
             hold at the end of an episode.
+        time_sampling: how the flow time ``s`` (0 = noise, 1 = data) is drawn when not given:
+            ``"uniform"`` (default, U[0, 1]), ``"logit_normal"`` (sigmoid of N(0, 1), SD3's) or
+            ``"beta"`` (π0's Beta(1.5, 1) over its noise level, here ``s = 0.999 (1 - τ)`` with
+            ``τ ~ Beta(1.5, 1)``: more weight on the noisy end).
 
     Examples:
         >>> import torch
@@ -163,7 +185,8 @@ class FlowMatchingLoss(LossModule):
     target_flow_params: TensorDictParams
 
     def __init__(self, flow: FlowTransformer, *, cameras: Sequence[str] | None = None,
-                 lambda_action: float = 1.0, lambda_visual: float = 1.0, mask_padding: bool = False) -> None:
+                 lambda_action: float = 1.0, lambda_visual: float = 1.0, mask_padding: bool = False,
+                 time_sampling: str = "uniform") -> None:
         if not isinstance(flow, FlowTransformer):
             raise TypeError(f"flow: expected a FlowTransformer, got {type(flow).__name__}")
         self._in_keys = self._out_keys = None
@@ -175,6 +198,9 @@ class FlowMatchingLoss(LossModule):
         if not isinstance(mask_padding, bool):
             raise TypeError(f"mask_padding: expected a bool, got {mask_padding!r}")
         self.mask_padding = mask_padding
+        if time_sampling not in TIME_SAMPLING:
+            raise ValueError(f"time_sampling: expected one of {', '.join(TIME_SAMPLING)}, got {time_sampling!r}")
+        self.time_sampling = time_sampling
         self.convert_to_functional(flow, "flow")
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -231,7 +257,7 @@ class FlowMatchingLoss(LossModule):
 
         Args:
             tensordict: the batch.
-            s: flow times ``[B]`` in [0, 1]; drawn ``U[0, 1]`` if ``None``.
+            s: flow times ``[B]`` in [0, 1]; drawn by ``time_sampling`` if ``None``.
             noise_action: ε_a ``[B, T, d_a]``; drawn ``N(0, I)`` if ``None``.
             noise_latents: ε_v, camera -> ``[B, T, K, d_v]``; drawn ``N(0, I)`` if ``None``.
             generator: the ``torch.Generator`` used for what is drawn (order: s, ε_a, ε_v).
@@ -246,7 +272,7 @@ class FlowMatchingLoss(LossModule):
                              f"got shape {list(hidden.shape)}")
 
         if s is None:
-            s = torch.rand(B, generator=generator, device=device)
+            s = sample_flow_time(B, self.time_sampling, generator=generator, device=device)
         elif not isinstance(s, torch.Tensor) or s.shape != (B,) or not s.is_floating_point() \
                 or bool(((s < 0) | (s > 1)).any()):
             raise ValueError(f"s: expected float flow times [{B}] in [0, 1], got "

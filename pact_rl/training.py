@@ -1,5 +1,6 @@
 """Pieces every training recipe shares: typed configs from JSON + ``--set`` overrides, the warm-up +
-cosine schedule, the bf16 choice (``train.bf16``: auto/true/false, :mod:`pact_rl.precision`) and
+cosine schedules (:class:`LandingSchedule` lands at the run's end whichever budget ends it), the
+EMA of the weights (:class:`EMAConfig`, :func:`make_ema`), the bf16 choice (``train.bf16``: auto/true/false, :mod:`pact_rl.precision`) and
 bf16 autocast with the CPU attention-kernel choice, and step checkpoint folders.
 
 The recipes (``recipes/train_codec.py``, ``recipes/train_wam.py``) keep their own config
@@ -14,13 +15,16 @@ import json
 import math
 import os
 import shutil
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from pact_rl.errors import UsageError
 
-__all__ = ["load_config", "config_from_dict", "apply_override", "warmup_cosine", "autocast", "resolve_precision",
+__all__ = ["load_config", "config_from_dict", "apply_override", "warmup_cosine", "LandingSchedule", "EMAConfig",
+           "ema_decay", "make_ema", "autocast", "resolve_precision",
            "checkpoint_dir",
            "latest_checkpoint", "commit_checkpoint", "RECORD_BASE", "portable_path", "recorded_path",
            "portable_command", "portable_record", "machine_record", "add_budget_arguments"]
@@ -176,6 +180,154 @@ def warmup_cosine(warmup_steps: int, max_steps: int, min_lr_ratio: float):
         return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
 
     return factor
+
+
+class LandingSchedule:
+    """Linear warm-up, then cosine decay that reaches ``min_lr_ratio`` of the peak at the run's end,
+    whichever budget ends it: ``max_steps`` optimizer steps or ``time_limit_s`` seconds of training.
+
+    Progress is ``max(steps / max_steps, elapsed / time_limit_s)``; the cosine runs over the progress
+    left when the warm-up ended, so a time-limited run lands as surely as a step-limited one. The lr
+    of update ``k`` (0-based) is set before it: ``peak * (k + 1) / warmup_steps`` during the warm-up,
+    and the last update of a step-limited run uses exactly ``peak * min_lr_ratio``. Elapsed time is
+    the training loop's (:meth:`start` at the loop's start), summed over resumes: ``state_dict``
+    holds the steps, the elapsed seconds and the warm-up's end, so a resumed run continues the same
+    curve and the same time budget. :meth:`finished` is the loop's stop test.
+
+    ``clock``: seconds (default ``time.perf_counter``); tests pass a fake one."""
+
+    def __init__(self, optimizer, *, warmup_steps: int, max_steps: int, min_lr_ratio: float,
+                 time_limit_s: float | None = None, clock=time.perf_counter):
+        if not 0.0 <= min_lr_ratio <= 1.0:
+            raise UsageError("optim.min_lr_ratio", "a ratio in [0, 1]", repr(min_lr_ratio))
+        if max_steps < 1:
+            raise UsageError("train.max_steps", "a positive number of steps", repr(max_steps))
+        if time_limit_s is not None and not time_limit_s > 0:
+            raise UsageError("train.time_limit_min", "a positive number of minutes, or null", repr(time_limit_s))
+        self.optimizer = optimizer
+        self.base_lrs = [g.get("initial_lr", g["lr"]) for g in optimizer.param_groups]
+        for g, lr in zip(optimizer.param_groups, self.base_lrs):
+            g["initial_lr"] = lr
+        self.warmup_steps, self.max_steps, self.min_lr_ratio = max(0, int(warmup_steps)), int(max_steps), min_lr_ratio
+        self.time_limit_s, self.clock = time_limit_s, clock
+        self.steps, self.elapsed_before, self.warm_progress = 0, 0.0, None
+        self._t0 = None
+        self._apply()
+
+    # -- time and progress
+    def start(self) -> None:
+        """Start (or restart, after a resume) the clock of this invocation."""
+        self._t0 = self.clock()
+
+    def elapsed_s(self) -> float:
+        return self.elapsed_before + (0.0 if self._t0 is None else self.clock() - self._t0)
+
+    def progress(self, steps: int | None = None) -> float:
+        """Fraction of the run's budget used after ``steps`` updates (default: those done). For an
+        update still to come, the time it will have used is estimated at the mean step time so far."""
+        steps = self.steps if steps is None else steps
+        p = steps / self.max_steps
+        if self.time_limit_s:
+            elapsed = self.elapsed_s()
+            if steps > self.steps and self.steps:
+                elapsed += (steps - self.steps) * elapsed / self.steps
+            p = max(p, elapsed / self.time_limit_s)
+        return min(1.0, p)
+
+    def finished(self) -> bool:
+        return self.progress() >= 1.0
+
+    # -- the factor
+    def factor(self, k: int) -> float:
+        """The lr factor of update ``k`` (0-based), given the time used so far."""
+        if k < self.warmup_steps:
+            return (k + 1) / self.warmup_steps
+        if self.warm_progress is None:
+            self.warm_progress = self.progress(self.warmup_steps)
+        p = self.progress(k + 1)
+        t = 1.0 if self.warm_progress >= 1.0 else min(1.0, max(0.0, (p - self.warm_progress) / (1 - self.warm_progress)))
+        return self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+
+    def _apply(self) -> None:
+        f = self.factor(self.steps)
+        for g, lr in zip(self.optimizer.param_groups, self.base_lrs):
+            g["lr"] = lr * f
+        self._last_lr = [g["lr"] for g in self.optimizer.param_groups]
+
+    def step(self) -> None:
+        """After ``optimizer.step()``: count the update and set the lr of the next one."""
+        self.steps += 1
+        self._apply()
+
+    def get_last_lr(self) -> list[float]:
+        """The lr the next update will use (as ``torch.optim.lr_scheduler``)."""
+        return list(self._last_lr)
+
+    def state_dict(self) -> dict:
+        return {"steps": self.steps, "elapsed_s": self.elapsed_s(), "warm_progress": self.warm_progress,
+                "base_lrs": list(self.base_lrs), "_last_lr": list(self._last_lr)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.steps, self.elapsed_before = int(state["steps"]), float(state["elapsed_s"])
+        self.warm_progress, self.base_lrs = state["warm_progress"], list(state["base_lrs"])
+        self._t0 = None
+        for g, lr in zip(self.optimizer.param_groups, self.base_lrs):
+            g["initial_lr"] = lr
+        self._apply()
+        if self._last_lr != list(state["_last_lr"]):  # time-limited: the lr follows the clock, exact only by steps
+            self._last_lr = list(state["_last_lr"])
+            for g, lr in zip(self.optimizer.param_groups, self._last_lr):
+                g["lr"] = lr
+
+
+# --------------------------------------------------------------------------------------------- EMA
+@dataclass
+class EMAConfig:
+    """An exponential moving average of the trained weights; checkpoints save it as the policy (what
+    is evaluated and shipped) and keep the raw weights for resume.
+
+    ``kind``: ``"warmup"`` (Diffusion Policy's: decay ``1 - n^-power`` after ``n`` updates, capped at
+    ``decay``; power 0.75, max 0.9999), ``"constant"`` (``decay`` from the first update, as openpi's
+    0.99) or ``"off"`` (the raw weights are the policy)."""
+
+    kind: str = "warmup"
+    decay: float = 0.9999
+    power: float = 0.75
+
+    def __post_init__(self):
+        if self.kind not in ("warmup", "constant", "off"):
+            raise UsageError("ema.kind", "warmup, constant or off", repr(self.kind))
+        if not 0.0 <= self.decay < 1.0:
+            raise UsageError("ema.decay", "a decay in [0, 1)", repr(self.decay))
+        if not self.power > 0:
+            raise UsageError("ema.power", "a positive power", repr(self.power))
+
+
+def ema_decay(n_averaged: int, cfg: EMAConfig) -> float:
+    """The decay of the update that follows ``n_averaged`` earlier ones (the first one copies)."""
+    if n_averaged < 1:
+        return 0.0
+    if cfg.kind == "constant":
+        return cfg.decay
+    return min(cfg.decay, 1.0 - float(n_averaged) ** -cfg.power)
+
+
+def make_ema(module: torch.nn.Module, cfg: EMAConfig):
+    """A ``torch.optim.swa_utils.AveragedModel`` of ``module`` with :func:`ema_decay`, or None when
+    ``cfg.kind == "off"``. Call ``ema.update_parameters(module)`` after every optimizer step; its
+    ``state_dict()`` (the averaged weights and ``n_averaged``) makes a resume exact. Buffers follow
+    the module (not averaged)."""
+    if cfg.kind == "off":
+        return None
+    from torch.optim.swa_utils import AveragedModel
+
+    def multi_avg_fn(ema_params, model_params, n_averaged):
+        d = ema_decay(int(n_averaged), cfg)
+        torch._foreach_lerp_(ema_params, model_params, 1.0 - d)
+
+    ema = AveragedModel(module, multi_avg_fn=multi_avg_fn, use_buffers=False)
+    ema.requires_grad_(False)
+    return ema
 
 
 # ---------------------------------------------------------------------------------------- autocast

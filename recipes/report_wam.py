@@ -4,9 +4,12 @@ Each row is one ``pact-rl evaluate`` output (``eval_info.json``) of a ``recipes/
 checkpoint, joined with that run's record: success with its 95% Wilson interval, the highest task
 stage reached (episodes per stage), proposal latency p50/p90, mean approved horizon, and the
 training wall time and windows seen up to the checkpoint (from ``<run>/metrics.jsonl``, whose
-``windows_per_s`` entries are summed over the logged intervals). Writes markdown and JSON.
+``windows_per_s`` entries are summed over the logged intervals), and success by the object's start
+position: four equal bins of the task's placement range in x and in y (transfer_cube: the cube's
+x ∈ [0, 0.2], y ∈ [0.4, 0.6]; the layout of each episode is redrawn from its recorded
+``episode_seed`` by the task's own ``episode_params``). Writes markdown and JSON.
 
-    python recipes/report_wam.py EVAL_DIR [EVAL_DIR ...] [--label NAME ...] --out runs/report_wam
+    python recipes/report_wam.py EVAL_DIR [EVAL_DIR ...] [--label NAME ...] [--command TEMPLATE] --out runs/report_wam
 """
 
 from __future__ import annotations
@@ -50,6 +53,44 @@ def training_progress(checkpoint: str | None) -> dict:
             "windows_seen": step * batch if batch else None}
 
 
+LAYOUT_KEYS = {"transfer_cube": "box_xyz", "insertion": "peg_xyz"}  # the object whose start the bins follow
+
+
+def layout_bins(info: dict, bins: int = 4) -> dict | None:
+    """Success per equal-width bin of the object's start x and y over the task's placement range:
+    ``{"key", "x_edges", "y_edges", "x": [[successes, episodes], ...], "y": [...]}``; None for a
+    task without a single object layout (``LAYOUT_KEYS``)."""
+    import numpy as np
+
+    cfg = info.get("config", {})
+    key = LAYOUT_KEYS.get(cfg.get("task"))
+    if key is None:
+        return None
+    from pact_rl.envs.registry import make_dm_env
+
+    env = make_dm_env(cfg["task"], variant=cfg.get("variant", "clean"), cameras=("top",), image_size=32)
+    try:
+        xyz = np.array([env.task.episode_params(e["episode_seed"])[key][:2] for e in info["episodes"]])
+        ranges = [getattr(env.task, a, None) for a in ("X", "Y")]
+    finally:
+        env.close()
+    if cfg.get("task") == "insertion":  # the peg's range is the first of the pair
+        ranges = [getattr(env.task, "PEG_X", None), getattr(env.task, "Y", None)]
+    ok = np.array([bool(e["success"]) for e in info["episodes"]])
+    out = {"key": key}
+    for axis, name in enumerate("xy"):
+        lo, hi = ranges[axis] if ranges[axis] is not None else (xyz[:, axis].min(), xyz[:, axis].max())
+        edges = np.linspace(lo, hi, bins + 1)
+        which = np.clip(np.searchsorted(edges, xyz[:, axis], side="right") - 1, 0, bins - 1)
+        out[f"{name}_edges"] = [round(float(v), 4) for v in edges]
+        out[name] = [[int(ok[which == b].sum()), int((which == b).sum())] for b in range(bins)]
+    return out
+
+
+def _bins_text(counts) -> str:
+    return " / ".join(f"{100 * k / n:.0f}" if n else "-" for k, n in counts)
+
+
 def row_of(eval_dir: Path, label: str | None) -> dict:
     info = json.loads((eval_dir / "eval_info.json").read_text())
     agg = info["aggregate"]
@@ -63,12 +104,14 @@ def row_of(eval_dir: Path, label: str | None) -> dict:
             "highest_stage": max(stages) if stages else None,
             "mean_approved_horizon": agg.get("mean_approved_horizon"),
             "proposal_latency_p50_s": lat.get("p50"), "proposal_latency_p90_s": lat.get("p90"),
-            "checkpoint": ckpt, **training_progress(ckpt)}
+            "checkpoint": ckpt, "layout": layout_bins(info), **training_progress(ckpt)}
 
 
-def markdown(rows: list[dict]) -> str:
-    head = ("| run | protocol | success | 95% Wilson | stages reached (stage: episodes) | proposal p50 / p90 s "
-            "| train step | train wall min | windows seen |\n|---|---|---|---|---|---|---|---|---|")
+def markdown(rows: list[dict], command: str | None = None) -> str:
+    head = ("| run | protocol | success | 95% Wilson | success % by start x / by start y (4 bins each) "
+            "| stages reached (stage: episodes) | proposal p50 / p90 s "
+            "| train step | train wall min | windows seen |" + (" command |" if command else "")
+            + "\n|---|---|---|---|---|---|---|---|---|---|" + ("---|" if command else ""))
     lines = [head]
     for r in rows:
         lo, hi = r["wilson_95"]
@@ -76,9 +119,12 @@ def markdown(rows: list[dict]) -> str:
         p50, p90 = r["proposal_latency_p50_s"], r["proposal_latency_p90_s"]
         lat = f"{p50:.2f} / {p90:.2f}" if p50 is not None else "-"
         tm = f"{r['train_minutes']:.0f}" if r.get("train_minutes") else "-"
+        lay = r.get("layout")
+        where = f"{_bins_text(lay['x'])} · {_bins_text(lay['y'])}" if lay else "-"
         lines.append(f"| {r['label']} | {r['protocol']} | {r['successes']}/{r['episodes']} "
-                     f"({100 * r['success_rate']:.0f}%) | [{100 * lo:.0f}, {100 * hi:.0f}] | {stages} | {lat} | "
-                     f"{r.get('step', '-')} | {tm} | {r.get('windows_seen') or '-'} |")
+                     f"({100 * r['success_rate']:.0f}%) | [{100 * lo:.0f}, {100 * hi:.0f}] | {where} | {stages} | {lat} | "
+                     f"{r.get('step', '-')} | {tm} | {r.get('windows_seen') or '-'} |"
+                     + (f" `{command.format(label=r['label'])}` |" if command else ""))
     return "\n".join(lines) + "\n"
 
 
@@ -86,6 +132,8 @@ def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("eval_dirs", nargs="+", help="directories holding eval_info.json (pact-rl evaluate --out)")
     p.add_argument("--label", action="append", default=[], help="row labels, in the order of the directories")
+    p.add_argument("--command", help="a last column: the command that reproduces a row, {label} replaced by "
+                                     "its label (e.g. 'recipes/levers.sh {label}')")
     p.add_argument("--out", help="write <out>.md and <out>.json")
     a = p.parse_args(argv)
     if a.label and len(a.label) != len(a.eval_dirs):
@@ -94,7 +142,7 @@ def main(argv=None) -> list[dict]:
         if not (Path(d) / "eval_info.json").is_file():
             p.error(f"eval_dirs: {d} has no eval_info.json (write one with pact-rl evaluate --out {d})")
     rows = [row_of(Path(d), a.label[i] if a.label else None) for i, d in enumerate(a.eval_dirs)]
-    text = markdown(rows)
+    text = markdown(rows, a.command)
     print(text, end="")
     if a.out:
         out = Path(a.out)

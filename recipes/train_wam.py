@@ -12,13 +12,17 @@ mean/std ``Normalizer``s fitted on the train split (saved with every checkpoint)
 
 Model: ``HistoryEncoder`` (context h_t) + ``FlowTransformer`` trained end to end with
 ``FlowMatchingLoss`` (the paper's CFM objective); the codec stays frozen. AdamW β = (0.9, 0.999),
-ε = 1e-8, weight decay 0.1, linear warm-up then cosine decay, gradient clipping, bf16 autocast
+ε = 1e-8, weight decay 0.1, linear warm-up then cosine decay to 1% of the peak at the run's end —
+``train.max_steps`` or ``train.time_limit_min``, whichever ends it (``pact_rl.training.LandingSchedule``;
+the time budget is summed over resumes), gradient clipping, an EMA of the weights (``ema``: Diffusion
+Policy's warm-up, power 0.75, max 0.9999; ``ema.kind=off`` trains without), bf16 autocast
 by ``train.bf16``: ``"auto"`` (the default: on only where the device computes bf16 natively — a CPU
 with AMX or AVX512_BF16, CUDA with bf16 — since on an AVX2-only CPU bf16 training ran 17x slower
 than fp32), ``true`` or ``false``; resolved once at start, printed and saved in ``run.json``
 (``"precision"``, ``pact_rl.precision``). Checkpoints ``<out>/checkpoints/step-XXXXXXXX/`` hold ``policy/`` (a complete
-``pact_rl.modules.actor.load_policy`` directory: weights, configs, normalizer stats and the codec
-with its fingerprint) and ``train_state.pt``; built under ``.partial`` and renamed. ``--resume``
+``pact_rl.modules.actor.load_policy`` directory: the EMA weights when on, configs, normalizer stats
+and the codec with its fingerprint) and ``train_state.pt`` (the raw weights, the EMA, optimizer,
+schedule, RNGs, data position); built under ``.partial`` and renamed. ``--resume``
 continues from the newest. Metrics go to a TorchRL logger (``CSVLogger`` by default) and
 ``<out>/metrics.jsonl``; held-out evaluation reports the normalized action MSE of sampled chunks
 and the forecast PSNR at steps 4/8/12/16 against the recorded frames.
@@ -91,6 +95,7 @@ class LossConfig:
     lambda_action: float = 1.0
     lambda_visual: float = 1.0
     mask_padding: bool = False           # True: leave pairs past an episode's end out; False: learn the hold
+    time_sampling: str = "uniform"       # flow time s: "uniform" | "logit_normal" | "beta" (pi0's)
 
 
 @dataclass
@@ -100,7 +105,7 @@ class OptimConfig:
     eps: float = 1e-8
     weight_decay: float = 0.1
     warmup_steps: int = 100              # paper: 1,000 updates; tiny: ~5% of a short run
-    min_lr_ratio: float = 0.1
+    min_lr_ratio: float = 0.01           # the cosine lands here at the run's end (steps or minutes)
     grad_clip: float = 1.0
 
 
@@ -143,6 +148,7 @@ class TrainWAMConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainSection = field(default_factory=TrainSection)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    ema: training.EMAConfig = field(default_factory=training.EMAConfig)
 
 
 PRESET_STRIDE = {"tiny": 4, "paper": 1}
@@ -276,14 +282,18 @@ def trainable_parameters(module: torch.nn.Module) -> list[torch.nn.Parameter]:
     return out
 
 
-def make_optimizer(params, cfg: OptimConfig, max_steps: int):
+def make_optimizer(params, cfg: OptimConfig, train: TrainSection):
+    """AdamW (weight decay on matrices only) and its :class:`pact_rl.training.LandingSchedule`: warm-up,
+    then cosine to ``optim.min_lr_ratio`` of the peak at the run's end, ``train.max_steps`` or
+    ``train.time_limit_min`` (summed over resumes), whichever comes first."""
     decay = [p for p in params if p.dim() >= 2]
     no_decay = [p for p in params if p.dim() < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}],
                             lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, training.warmup_cosine(cfg.warmup_steps, max_steps, cfg.min_lr_ratio))
+    sched = training.LandingSchedule(
+        opt, warmup_steps=cfg.warmup_steps, max_steps=train.max_steps, min_lr_ratio=cfg.min_lr_ratio,
+        time_limit_s=60 * train.time_limit_min if train.time_limit_min else None)
     return opt, sched
 
 
@@ -425,29 +435,46 @@ def evaluate(encoder, flow, codec, val_sampler, frames_source, cams, action_norm
 
 
 # ------------------------------------------------------------------------------------ checkpoints
+def policy_modules(encoder, flow, ema):
+    """(history encoder, flow) as evaluated and saved: the EMA's when ``ema`` is on, else the raw ones."""
+    return (ema.module["history"], ema.module["flow"]) if ema is not None else (encoder, flow)
+
+
 def save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch, batch_pos,
-                    dataset_info: dict) -> Path:
+                    dataset_info: dict, ema=None) -> Path:
+    """``policy/`` holds the weights a user runs (the EMA's, when on); ``train_state.pt`` the raw
+    weights, the EMA state, optimizer, schedule, RNGs and data position (what ``--resume`` needs)."""
     from pact_rl.modules.actor import save_policy
 
+    p_encoder, p_flow = policy_modules(encoder, flow, ema)
+
     def write(partial: Path) -> None:
-        save_policy(partial / "policy", history_encoder=encoder, flow=flow, codec=codec,
+        save_policy(partial / "policy", history_encoder=p_encoder, flow=p_flow, codec=codec,
                     action_normalizer=action_norm, latent_normalizers=latent_norms,
                     action_stride=action_stride(cfg),
-                    extra={"dataset": dataset_info, "step": step, "train_config": recorded_config(cfg)})
+                    extra={"dataset": dataset_info, "step": step, "train_config": recorded_config(cfg),
+                           "weights": "ema" if ema is not None else "raw"})
         torch.save({"step": step, "epoch": epoch, "batch_pos": batch_pos, "optimizer": opt.state_dict(),
+                    "model": {"history": encoder.state_dict(), "flow": flow.state_dict()},
+                    "ema": None if ema is None else ema.state_dict(),
                     "scheduler": sched.state_dict(), "torch_rng": torch.get_rng_state(),
                     "numpy_rng": np.random.get_state()}, partial / "train_state.pt")
 
     return training.commit_checkpoint(cfg.out, step, write, cfg.train.keep_ckpts)
 
 
-def load_checkpoint(path: Path, encoder, flow, opt, sched):
-    from pact_rl.modules.flow import load_flow
-    from pact_rl.modules.history import load_history_encoder
-
-    encoder.load_state_dict(load_history_encoder(path / "policy" / "history").state_dict())
-    flow.load_state_dict(load_flow(path / "policy" / "flow").state_dict())
+def load_checkpoint(path: Path, encoder, flow, opt, sched, ema=None):
     state = torch.load(path / "train_state.pt", weights_only=False)
+    if "model" not in state:
+        raise ValueError(f"--resume: {path} was written before train_state.pt kept the raw weights; "
+                         "start a new run (its policy/ folder still loads as a policy)")
+    encoder.load_state_dict(state["model"]["history"])
+    flow.load_state_dict(state["model"]["flow"])
+    if (ema is None) != (state.get("ema") is None):
+        raise ValueError(f"ema.kind: the checkpoint {path} was trained with the EMA "
+                         f"{'off' if state.get('ema') is None else 'on'}; resume it with the same ema.kind")
+    if ema is not None:
+        ema.load_state_dict(state["ema"])
     opt.load_state_dict(state["optimizer"])
     sched.load_state_dict(state["scheduler"])
     torch.set_rng_state(state["torch_rng"])
@@ -540,16 +567,18 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
 
     loss_module = FlowMatchingLoss(flow, cameras=cams if flow.config.variant != "action_only" else None,
                                    lambda_action=cfg.loss.lambda_action, lambda_visual=cfg.loss.lambda_visual,
-                                   mask_padding=cfg.loss.mask_padding)
+                                   mask_padding=cfg.loss.mask_padding, time_sampling=cfg.loss.time_sampling)
     wam = WAM(encoder, loss_module)
     params = trainable_parameters(wam)
-    opt, sched = make_optimizer(params, cfg.optim, cfg.train.max_steps)
+    opt, sched = make_optimizer(params, cfg.optim, cfg.train)
+    pair = torch.nn.ModuleDict({"history": encoder, "flow": flow})
+    ema = training.make_ema(pair, cfg.ema)  # the weights checkpoints save as the policy
     step, epoch, batch_pos = 0, 0, 0
     if resume:
         ckpt = training.latest_checkpoint(out)
         if ckpt is None:
             raise FileNotFoundError(f"--resume: no checkpoint under {training.checkpoint_dir(out)}")
-        step, epoch, batch_pos = load_checkpoint(ckpt, encoder, flow, opt, sched)
+        step, epoch, batch_pos = load_checkpoint(ckpt, encoder, flow, opt, sched, ema)
         if rank == 0:
             print(f"resumed from {ckpt} at step {step}")
     elif training.latest_checkpoint(out) is not None:
@@ -576,7 +605,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
               f"{n_params / 1e6:.2f} M trainable params; codec {fp}; {world} rank(s)")
     metrics_log = out / "metrics.jsonl"
     t0 = time.perf_counter()
-    deadline = t0 + 60 * cfg.train.time_limit_min if cfg.train.time_limit_min else math.inf
+    sched.start()  # the time budget (train.time_limit_min) counts the training loop, summed over resumes
     terms, evals, ckpt, seen = {}, {}, None, 0
     t_ckpt = t0
     t_log, seen_log = t0, 0
@@ -595,6 +624,8 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
             gnorm = float(torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip))
             opt.step()
             sched.step()
+            if ema is not None:
+                ema.update_parameters(pair)
             step += 1
             seen += len(td) * world
             bar.update(1)
@@ -608,7 +639,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
                     logger.log_scalar(f"train/{k}", v, step=step)
                 with metrics_log.open("a") as f:
                     f.write(json.dumps({"step": step, "train": terms}) + "\n")
-            stop = step >= cfg.train.max_steps or time.perf_counter() >= deadline
+            stop = sched.finished()
             if world > 1:  # every rank stops at the same step
                 flag = torch.tensor([float(stop)])
                 dist.all_reduce(flag, op=dist.ReduceOp.MAX)
@@ -618,11 +649,12 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
             if rank == 0 and due and not stop:
                 t_ckpt = time.perf_counter()
                 ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched,
-                                       step, epoch, batch_pos + 1, dataset_info)
+                                       step, epoch, batch_pos + 1, dataset_info, ema)
                 update_run_record(out, elapsed_s=time.perf_counter() - t0, step=step)
             if rank == 0 and (val_sampler or cfg.eval.train_windows) and cfg.eval.every \
                     and step % cfg.eval.every == 0 and not stop:
-                evals = evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source, cams,
+                evals = evaluate_all(*policy_modules(encoder, flow, ema), codec, val_sampler, train_sampler,
+                                     frames_source, cams,
                                      action_norm, latent_norms, cfg)
                 bar.write(f"step {step}: " + " ".join(f"{k} {v:.4f}" for k, v in evals.items()))
                 for k, v in evals.items():
@@ -640,10 +672,11 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
               "precision": precision.as_dict()}
     if rank == 0:
         ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch,
-                               batch_pos + 1, dataset_info)
+                               batch_pos + 1, dataset_info, ema)
         update_run_record(out, elapsed_s=elapsed, step=step, finished=True)
         if val_sampler or cfg.eval.train_windows:
-            evals = evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source, cams,
+            evals = evaluate_all(*policy_modules(encoder, flow, ema), codec, val_sampler, train_sampler,
+                                 frames_source, cams,
                                  action_norm, latent_norms, cfg)
             print(f"final step {step}: " + " ".join(f"{k} {v:.4f}" for k, v in evals.items()))
             for k, v in evals.items():

@@ -84,4 +84,38 @@ def test_report_wam_table(tmp_path):
     assert (r["successes"], r["highest_stage"], r["max_stage_counts"]) == (2, 4, {0: 1, 2: 1, 4: 2})
     assert (r["step"], r["windows_seen"]) == (20, 80) and abs(r["train_minutes"] - 40 / 60) < 1e-9  # 2 x 10 steps x 4 / 2
     md = (tmp_path / "table.md").read_text()
-    assert "| tiny | full | 2/4 (50%) | [15, 85] | 0: 1, 2: 1, 4: 2 | 0.50 / 0.90 | 20 | 1 | 80 |" in md
+    assert "| tiny | full | 2/4 (50%) | [15, 85] | - | 0: 1, 2: 1, 4: 2 | 0.50 / 0.90 | 20 | 1 | 80 |" in md
+
+
+def test_report_wam_bins_success_by_the_cube_start(tmp_path):
+    """transfer_cube rows: success per equal bin of the cube's start x and y, each episode placed by
+    the layout its recorded episode_seed draws; the command column fills in the label."""
+    import numpy as np
+
+    from pact_rl.envs import make_dm_env
+    from tests.recipe_loader import load_recipe
+
+    report = load_recipe("report_wam")
+    env = make_dm_env("transfer_cube", image_size=24, seed=0)
+    seeds, xs = [], []
+    for s in range(400):  # find episode seeds whose cube starts in the lowest and the highest x bin
+        x = float(env.task.episode_params(s)["box_xyz"][0])
+        if (x < 0.05 and xs.count("lo") < 2) or (x >= 0.15 and xs.count("hi") < 2):
+            seeds.append(s), xs.append("lo" if x < 0.05 else "hi")
+        if len(seeds) == 4:
+            break
+    env.close()
+    episodes = [{"episode_seed": s, "success": w == "lo", "max_stage": 4 if w == "lo" else 0} for s, w in zip(seeds, xs)]
+    ev = tmp_path / "eval"
+    ev.mkdir()
+    (ev / "eval_info.json").write_text(json.dumps({
+        "config": {"task": "transfer_cube", "variant": "clean", "protocol": "full"}, "episodes": episodes,
+        "aggregate": {"episodes": 4, "successes": 2, "success_rate": 0.5, "wilson_95": [0.15, 0.85]}}))
+    rows = report.main([str(ev), "--label", "row1", "--command", "recipes/levers.sh {label}",
+                        "--out", str(tmp_path / "table")])
+    lay = rows[0]["layout"]
+    assert lay["key"] == "box_xyz" and lay["x_edges"] == [0.0, 0.05, 0.1, 0.15, 0.2]
+    assert lay["x"] == [[2, 2], [0, 0], [0, 0], [0, 2]]
+    assert sum(n for _, n in lay["y"]) == 4 and np.sum([k for k, _ in lay["y"]]) == 2
+    md = (tmp_path / "table.md").read_text()
+    assert "| 100 / - / - / 0 · " in md and "`recipes/levers.sh row1` |" in md

@@ -154,10 +154,19 @@ def test_resume_is_exact(train_wam, setup, tmp_path):
     sa, sb = (torch.load(d / "train_state.pt", weights_only=False) for d in (a, b))
     assert (sa["step"], sa["epoch"], sa["batch_pos"]) == (sb["step"], sb["epoch"], sb["batch_pos"]) == (4, 1, 1)
     assert sa["optimizer"]["state"], "no optimizer moments saved"
-    for key in ("optimizer", "scheduler", "torch_rng", "numpy_rng"):
+    for key in ("optimizer", "torch_rng", "numpy_rng", "model", "ema"):
         _assert_identical(sa[key], sb[key], key)
+    # the schedule: the same steps, warm-up end and lr (elapsed seconds are the clock's, not compared)
+    _assert_identical({k: v for k, v in sa["scheduler"].items() if k != "elapsed_s"},
+                      {k: v for k, v in sb["scheduler"].items() if k != "elapsed_s"}, "scheduler")
     lrs = [g["lr"] for g in sb["optimizer"]["param_groups"]]
     assert lrs == sb["scheduler"]["_last_lr"] and lrs[0] > 0
+    # the EMA is on by default: policy/ holds the averaged weights, train_state.pt the raw ones
+    assert sb["ema"] is not None and int(sb["ema"]["n_averaged"]) == 4
+    raw = sb["model"]["flow"]
+    ema_flow = load_flow(b / "policy" / "flow").state_dict()
+    assert any(not torch.equal(raw[k], ema_flow[k]) for k in raw if raw[k].is_floating_point())
+    assert json.loads((b / "policy" / "policy.json").read_text())["weights"] == "ema"
 
 
 def test_run_record_per_invocation(train_wam, setup, tmp_path):

@@ -171,6 +171,12 @@ class BimanualTask(suite_base.Task):
         return obs
 
     # ------------------------------------------------------------------ episode
+    def episode_params(self, episode_seed: int) -> dict:
+        """The layout ``params`` of the episode drawn from ``episode_seed`` (its first draw), without
+        touching the physics: what ``initialize_episode`` applies, e.g. ``box_xyz`` of transfer_cube.
+        Reports use it to relate an evaluated episode (its recorded ``episode_seed``) to its layout."""
+        return self.sample_episode(np.random.default_rng(int(episode_seed)), wide=self.variant == "randomized")
+
     def initialize_episode(self, physics):
         forced, self._forced_episode_seed = getattr(self, "_forced_episode_seed", None), None
         episode_seed = int(self.random.randint(0, 2**31 - 1)) if forced is None else forced

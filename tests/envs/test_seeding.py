@@ -67,3 +67,23 @@ def test_no_module_level_randomness():
     b = make_dm_env("insertion", variant="randomized", cameras=(), seed=3)
     b.reset()
     np.testing.assert_array_equal(a.physics.data.qpos, b.physics.data.qpos)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_episode_params_redraws_the_layout_from_its_seed(task):
+    """``task.episode_params(episode_seed)`` gives the layout the episode of that seed was reset to
+    (what reports use to place an evaluated episode by its recorded seed), for both variants."""
+    for variant in ("clean", "randomized"):
+        env = make_dm_env(task, variant=variant, image_size=24, seed=5)
+        for _ in range(2):
+            env.reset()
+            drawn = env.task.episode.params
+            again = make_dm_env(task, variant=variant, image_size=24, seed=99).task.episode_params(
+                env.task.episode.episode_seed)
+            assert drawn.keys() == again.keys()
+            for k in drawn:
+                if isinstance(drawn[k], np.ndarray):
+                    np.testing.assert_array_equal(drawn[k], again[k])
+                else:
+                    assert repr(drawn[k]) == repr(again[k]), k
+        env.close()

@@ -708,3 +708,30 @@ def test_latent_group_must_divide_latent_tokens():
         small_config(latent_tokens=4, latent_group=3)
     with pytest.raises(ValueError, match="latent_group"):
         small_config(latent_group=0)
+
+
+def test_flow_time_sampling_distributions():
+    """uniform, logit-normal (mean 1/2, mass in the middle) and π0's Beta (mass at the noisy end,
+    s < 0.999), each reproducible from a seeded generator; an unknown kind is refused."""
+    from pact_rl.modules.flow import TIME_SAMPLING, FlowConfig, FlowMatchingLoss, FlowTransformer, sample_flow_time
+
+    n = 200_000
+    draws = {k: sample_flow_time(n, k, generator=torch.Generator().manual_seed(0)) for k in TIME_SAMPLING}
+    for k, s in draws.items():
+        assert s.shape == (n,) and float(s.min()) >= 0.0 and float(s.max()) <= 1.0, k
+        assert torch.equal(s, sample_flow_time(n, k, generator=torch.Generator().manual_seed(0))), k
+    assert abs(float(draws["uniform"].mean()) - 0.5) < 0.01
+    ln = draws["logit_normal"]
+    assert abs(float(ln.mean()) - 0.5) < 0.01
+    assert float(((ln > 0.25) & (ln < 0.75)).float().mean()) > 0.6  # uniform would give 0.5
+    beta = draws["beta"]
+    # s = 0.999 (1 - τ), τ ~ Beta(1.5, 1): E[τ] = 0.6, so E[s] = 0.3996; P(s < 0.5) = 1 - 0.5^1.5 ≈ 0.646
+    assert abs(float(beta.mean()) - 0.999 * 0.4) < 0.01
+    assert abs(float((beta < 0.4995).float().mean()) - (1 - 0.5 ** 1.5)) < 0.01
+    assert float(beta.max()) <= 0.999
+    with pytest.raises(ValueError, match="time_sampling"):
+        sample_flow_time(4, "cosine")
+    flow = FlowTransformer(FlowConfig.tiny(horizon=4, latent_tokens=8, width=32, depth=1, heads=2))
+    with pytest.raises(ValueError, match="time_sampling"):
+        FlowMatchingLoss(flow, cameras=("top",), time_sampling="cosine")
+    assert FlowMatchingLoss(flow, cameras=("top",), time_sampling="beta").time_sampling == "beta"
