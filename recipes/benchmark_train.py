@@ -78,7 +78,7 @@ def build(tw, variant: str, *, baseline: bool, codec=None, config=None):
     loss = FlowMatchingLoss(flow, cameras=cams if flow.config.has_visual else None)
     wam = tw.WAM(encoder, loss)
     params = tw.trainable_parameters(wam)
-    opt, sched = tw.make_optimizer(params, cfg.optim, 10_000)
+    opt, sched = tw.make_optimizer(params, cfg.optim, dataclasses.replace(cfg.train, max_steps=10_000, time_limit_min=None))
     return cfg, codec, encoder, flow, wam, params, opt, sched
 
 
