@@ -328,21 +328,52 @@ def cmd_collect(args) -> int:
 
     report = collect(args.task, out=args.out, episodes=args.episodes, variant=args.variant,
                      action_mode=args.action_mode, seed=args.seed, cameras=tuple(args.cameras),
-                     image_size=args.image_size, progress=True)
-    print(f"wrote {report.written} episodes ({report.frames} frames) to {report.root}; "
+                     image_size=args.image_size, action_noise=args.action_noise,
+                     noise_seed=args.noise_seed, progress=True)
+    noise = f" with action noise σ={args.action_noise:g} rad" if args.action_noise else ""
+    print(f"wrote {report.written} episodes ({report.frames} frames){noise} to {report.root}; "
           f"discarded {report.discarded} failed expert episodes"
           + (f" (seeds {report.discarded_seeds})" if report.discarded_seeds else ""))
     return 0
+
+
+def recorded_env(root) -> dict | None:
+    """The ``env`` record of a dataset ``pact-rl collect`` wrote (``meta/pact_rl.json``, the
+    ``pact_rl.data.record.SIM_META`` a LeRobot-written dataset lacks), else ``None``."""
+    try:
+        env = json.loads((Path(root) / "meta" / "pact_rl.json").read_text()).get("env")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return env if isinstance(env, dict) else None
+
+
+def env_line(env: dict) -> str:
+    """``task variant action_mode`` of an ``env`` record, with its action noise where it has one."""
+    line = " ".join(str(env[k]) for k in ("task", "variant", "action_mode") if env.get(k))
+    sigma = env.get("action_noise")
+    if isinstance(sigma, (int, float)) and not isinstance(sigma, bool) and sigma > 0:
+        line += f", action noise σ={sigma:g} rad"
+    return line
 
 
 def cmd_dataset_info(args) -> int:
     from pact_rl.data.lerobot import open_dataset
 
     info = open_dataset(args.root).summary()
+    env = recorded_env(args.root)
+    if env is not None:  # recorded by pact-rl collect: the task, and the action noise of the recording
+        info["env"] = env
     if args.json is True:
         emit_json(info, True)
         return 0
     print(f"dataset:  {info['root']} (LeRobot {info['codebase_version']})")
+    if env is not None:
+        print(f"recorded: {' '.join(str(env[k]) for k in ('task', 'variant', 'action_mode') if env.get(k))}")
+        sigma = env.get("action_noise")
+        if isinstance(sigma, (int, float)) and not isinstance(sigma, bool):  # recorded since --action-noise
+            print("noise:    " + (f"action noise σ={sigma:g} rad per arm joint (noise seed "
+                                  f"{env.get('noise_seed', 0)}; the executed commands in sim.action)"
+                                  if sigma > 0 else "none (the expert's commands as executed)"))
     print(f"episodes: {info['episodes']}   frames: {info['frames']}   fps: {info['fps']}")
     print(f"cameras:  {', '.join(info['cameras']) or '-'}")
     print(f"tasks ({len(info['tasks'])}):")
@@ -526,7 +557,7 @@ def record_summary(record: dict) -> list[str]:
     data = []
     env = ds.get("env") or {}
     if env:
-        data.append(" ".join(str(env[k]) for k in ("task", "variant", "action_mode") if env.get(k)))
+        data.append(env_line(env))
     if ds.get("episodes") is not None:
         data.append(f"{ds['episodes']} episodes ({ds.get('train_episodes', '?')} train / "
                     f"{ds.get('val_episodes', '?')} val)")
@@ -788,6 +819,14 @@ def build_parser() -> argparse.ArgumentParser:
     _env_args(p)
     p.add_argument("--episodes", type=int_at_least(1), required=True, help="successful episodes to write")
     p.add_argument("--out", required=True, help="the new dataset folder (must not exist, or be empty)")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="DART-style noise-injected demonstrations (joint mode): the env executes the expert's "
+                        "command plus N(0, SIGMA^2) noise per arm joint, in radians (grippers clean), while the "
+                        "action column records the clean command (the expert's plan at that step, through IK "
+                        "from the perturbed joints) and sim.action the executed one; meta/pact_rl.json "
+                        "records SIGMA. 0: no noise")
+    p.add_argument("--noise-seed", type=int_at_least(0), default=0,
+                   help="seed of the action noise (each episode's noise: this seed and its episode_seed)")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("dataset", help="inspect LeRobot datasets", description="Inspect local LeRobot datasets.")

@@ -80,6 +80,25 @@ def _copy(shipped, tmp_path) -> Path:
     return tmp_path / NAME
 
 
+def test_codec_of_a_shipped_name_a_policy_and_a_codec_path(ckpt, shipped, tmp_path):
+    """pretrained.codec: the same codec from the shipped name (its history encoder's), the train_wam
+    policy directory and the save_codec path; eval mode; an unknown name lists the shipped ones."""
+    from pact_rl.modules.codec import codec_fingerprint, load_codec
+
+    want = codec_fingerprint(load_codec(ckpt / "policy" / "codec"))
+    by_name = pretrained.codec(NAME, root=shipped)
+    assert codec_fingerprint(by_name) == want and not by_name.training
+    assert by_name is not None and codec_fingerprint(pretrained.codec(shipped / NAME)) == want
+    assert codec_fingerprint(pretrained.codec(ckpt / "policy")) == want
+    assert codec_fingerprint(pretrained.codec(ckpt / "policy" / "codec")) == want
+    assert codec_fingerprint(pretrained.codec(str(ckpt / "policy" / "codec.safetensors"))) == want
+    with pytest.raises(pretrained.CheckpointNotFound, match=f"codec 'nope'.*shipped: {NAME}"):
+        pretrained.codec("nope", root=shipped)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="holds no codec"):
+        pretrained.codec(tmp_path / "empty")
+
+
 def test_list_is_empty_without_checkpoints(tmp_path):
     assert pretrained.list(root=tmp_path) == [] and pretrained.list(root=tmp_path / "missing") == []
     (tmp_path / "not-a-checkpoint").mkdir()  # a folder without policy.json is no checkpoint

@@ -54,7 +54,7 @@ from pathlib import Path
 from pact_rl._lazy import lazy_exports
 
 __all__ = ["ENV_VAR", "PACKAGE_DIR", "PRETRAINED_FORMAT", "MAX_BYTES", "CheckpointNotFound", "roots", "list",
-           "info", "path", "policy_info", "resolve", "is_shipped", "load", "reviewer", "has_reviewer",
+           "info", "path", "policy_info", "resolve", "is_shipped", "load", "codec", "reviewer", "has_reviewer",
            "check_files", "weights_digest",
            "export_pretrained", "action_difference", "check_bf16"]
 
@@ -223,6 +223,36 @@ def load(name: str | os.PathLike, *, root: str | os.PathLike | None = None, step
     _check("flow (flow.safetensors)", folder, flow_fingerprint(flow), meta, "flow_fingerprint")
     return assemble_policy(meta, encoder, flow, codec, folder / "normalizers", steps=steps, bf16=bf16,
                            generator=generator, map_location=map_location, reuse_context_kv=reuse_context_kv)
+
+
+def codec(source: str | os.PathLike, *, root: str | os.PathLike | None = None, map_location="cpu"):
+    """The :class:`pact_rl.modules.codec.TiTokVAE` that ``source`` names, in eval mode:
+
+    * a shipped name or folder: ``load(source).history_encoder.features.codec`` (files and
+      fingerprints checked as :func:`load` checks them; the history encoder's patch grid and the
+      previews' decoder);
+    * a ``recipes/train_wam.py`` policy directory (``policy.json`` + ``codec.*``): its ``codec``;
+    * a ``recipes/train_codec.py`` checkpoint directory (``codec.json`` + ``codec.safetensors``);
+    * a ``save_codec`` path, with or without its extension.
+
+    An existing path wins over a shipped name; anything else raises :class:`CheckpointNotFound`."""
+    from pact_rl.modules.codec import load_codec
+
+    p = Path(source)
+    if p.is_dir():
+        if is_shipped(p):
+            return load(p, map_location=map_location).history_encoder.features.codec.eval()
+        if (p / "codec.json").is_file():
+            return load_codec(p / "codec", map_location=map_location).eval()
+        raise FileNotFoundError(f"codec: {p} holds no codec (expected a shipped policy folder, a train_wam policy "
+                                "directory or a train_codec checkpoint with codec.json + codec.safetensors)")
+    if p.with_suffix(".json").is_file() or p.is_file():
+        return load_codec(p, map_location=map_location).eval()
+    if isinstance(source, str) and source in _folders(root):
+        return load(path(source, root=root), map_location=map_location).history_encoder.features.codec.eval()
+    available = ", ".join(list(root=root)) or "none"
+    raise CheckpointNotFound(f"codec {os.fspath(source)!r}: no such file or directory and no shipped checkpoint of "
+                             f"that name (shipped: {available})")
 
 
 def has_reviewer(name: str | os.PathLike, *, root: str | os.PathLike | None = None) -> bool:

@@ -37,6 +37,8 @@ def test_collect_layout(recorded):
               "task_index", "next.reward", "next.done", "next.success", "sim.state"):
         assert c in cols
     assert not any(c.startswith("observation.images") for c in cols)  # videos live in mp4s
+    assert "sim.action" not in cols  # without action noise the executed command is the action
+    assert json.loads((root / "meta/pact_rl.json").read_text())["env"]["action_noise"] == 0.0
     stats = json.loads((root / "meta/stats.json").read_text())
     assert np.array(stats["observation.images.top"]["mean"]).shape == (3, 1, 1)
     assert {"min", "max", "mean", "std", "count", "q01", "q99"} <= set(stats["action"])
@@ -88,8 +90,8 @@ def test_collect_reports_discarded(tmp_path, monkeypatch):
 
     real, calls = rec.record_episode, []
 
-    def flaky(env):  # the first expert episode "fails"
-        columns, videos, success = real(env)
+    def flaky(env, **noise):  # the first expert episode "fails"
+        columns, videos, success = real(env, **noise)
         calls.append(env)
         return columns, videos, success and len(calls) > 1
 
