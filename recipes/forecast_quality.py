@@ -22,12 +22,18 @@ At each horizon ``h`` of ``horizons`` (4, 8, 12, 16) and camera, per measured de
   codec and autocast the previews are decoded with);
 * ``persistence``: the decision-time frame ``O_t`` vs the real frame (a forecast that predicts
   no motion; a useful forecast beats it);
-* ``object``: the same three as PSNR over the task objects' image region only (MSE over the
-  masked pixels and channels): the union of the boxes of the task's props
-  (:func:`pact_rl.envs.projection.task_object_bodies`; the red cube for ``transfer_cube``)
-  projected into the camera at the real frame's state, grown by ``margin`` px. A full-frame PSNR
-  is dominated by the table and stays high when the cube is gone; this one does not. Frames where
-  no object is in view are left out (its own ``n``).
+* ``object``: the same three as PSNR over the task objects' pixels only
+  (``pact_rl.metrics.masked_psnr``: MSE over the masked pixels and channels): the pixels where
+  MuJoCo's segmentation render of the real frame's state shows one of the task's object geoms
+  (``pact_rl.data.object_masks.ObjectSegmenter``: the red cube for ``transfer_cube``, the peg and
+  socket for ``insertion``; the same renderer settings as the frames, so exactly the object's
+  pixels, hidden parts excluded). A full-frame PSNR is dominated by the table and stays high when
+  the cube is gone; this one does not. Frames where no object pixel is in view are left out (its
+  own ``n``).
+* ``object_box``: the same over the earlier, looser region: the union of the boxes of the task's
+  props (:func:`pact_rl.envs.projection.task_object_bodies`) projected into the camera at the real
+  frame's state, grown by ``margin`` px (mostly table around a small object; kept for comparison
+  with earlier runs).
 
 PSNR is averaged per frame over decisions (each frame's value capped at 100 dB, so identical
 frames do not make the mean infinite); ``psnr_of_mean_mse`` is PSNR of the mean MSE. SSIM is
@@ -42,7 +48,8 @@ Writes ``<out>/forecast_quality.json`` (atomically)::
      "metrics": {cam: {"<h>": {"n", "forecast": {"psnr", "ssim"}, "codec": {...},
                                "persistence": {...},
                                "object": {"n", "pixels", "forecast": {"psnr"}, "codec": {...},
-                                          "persistence": {...}}}}},
+                                          "persistence": {...}},
+                               "object_box": {... as "object"}}}},
      each leaf {"mean", "std", "median", "psnr_of_mean_mse" (PSNR only)},
      "alignment": {"checked_frames", "mismatched_decisions"}, "timing_s": {...},
      "records": [per-decision values]}
@@ -159,9 +166,10 @@ def planned_decisions(max_steps: int, horizon: int, per_episode: int) -> list[in
 # ------------------------------------------------------------------------------------ metrics
 def region_psnr(x: torch.Tensor, y: torch.Tensor, mask: np.ndarray) -> tuple[float, float]:
     """``(psnr, mse)`` of float ``[3, S, S]`` images over the pixels of bool ``mask [S, S]``
-    (all three channels), the PSNR capped at ``PSNR_CAP_DB``."""
-    m = torch.from_numpy(mask)
-    mse = float((x - y).pow(2)[:, m].mean())
+    (all three channels: ``pact_rl.metrics.masked_mse``), the PSNR capped at ``PSNR_CAP_DB``."""
+    from pact_rl.metrics import masked_mse
+
+    mse = float(masked_mse(x, y, torch.from_numpy(np.asarray(mask, dtype=bool)))[0][0])
     return _capped_psnr(mse), mse
 
 
@@ -201,10 +209,11 @@ def summarize(records: list[dict], cameras, horizons) -> dict:
             for s in SOURCES:
                 entry[s] = {"psnr": _stats([r[s]["psnr"] for r in rows], [r[s]["mse"] for r in rows]),
                             "ssim": _stats([r[s]["ssim"] for r in rows])}
-            obj = [r["object"] for r in rows if r["object"] is not None]
-            entry["object"] = {"n": len(obj), "pixels": _stats([o["pixels"] for o in obj])}
-            for s in SOURCES:
-                entry["object"][s] = {"psnr": _stats([o[s]["psnr"] for o in obj], [o[s]["mse"] for o in obj])}
+            for name in ("object", "object_box"):
+                obj = [r[name] for r in rows if r.get(name) is not None]
+                entry[name] = {"n": len(obj), "pixels": _stats([o["pixels"] for o in obj])}
+                for s in SOURCES:
+                    entry[name][s] = {"psnr": _stats([o[s]["psnr"] for o in obj], [o[s]["mse"] for o in obj])}
             out[cam][str(h)] = entry
     return out
 
@@ -261,13 +270,15 @@ def make_env(cfg: ForecastQualityConfig, policy, action_mode: str, seed: int):
 @dataclass
 class Replay:
     """What the proposed actions did: the decision-time frame, the frames after each executed env
-    command (``[n, S, S, 3]`` uint8, ``n <= T·stride``) and the object boxes in them, per camera;
-    ``stride`` env commands per policy step, so checkpoint h is frame ``h·stride - 1``."""
+    command (``[n, S, S, 3]`` uint8, ``n <= T·stride``), the object boxes and (with a segmenter)
+    the object masks in them, per camera; ``stride`` env commands per policy step, so checkpoint h
+    is frame ``h·stride - 1``."""
 
     now: dict
     real: dict
     boxes: dict = field(default_factory=dict)
     stride: int = 1
+    masks: dict = field(default_factory=dict)  # per camera: bool [S, S] object masks of the real frames
 
     @property
     def length(self) -> int:
@@ -278,10 +289,12 @@ class Replay:
         return h * self.stride - 1
 
 
-def replay_proposal(replayer, td, actions: np.ndarray, cameras, bodies, margin: int, stride: int = 1) -> Replay:
+def replay_proposal(replayer, td, actions: np.ndarray, cameras, bodies, margin: int, stride: int = 1,
+                    segmenter=None) -> Replay:
     """Restore ``replayer`` to the decision point ``td`` (its ``episode_seed`` / ``("sim", ...)``
     keys) and execute the env commands ``actions`` ``[T·stride, d_a]``; stops where the task ends
-    the episode."""
+    the episode. ``segmenter``: an ``ObjectSegmenter`` of the replayer's env, whose masks of every
+    replayed state go to ``Replay.masks``."""
     from pact_rl.envs.projection import object_boxes
 
     ts = replayer.restore(td["episode_seed"], td["sim", "state"], td["sim", "step"])
@@ -289,12 +302,16 @@ def replay_proposal(replayer, td, actions: np.ndarray, cameras, bodies, margin: 
     model, data = env.physics.model.ptr, env.physics.data.ptr
     size = env.task.image_size
     rep = Replay(now={c: ts.observation["images"][c] for c in cameras}, real={c: [] for c in cameras},
-                 boxes={c: [] for c in cameras}, stride=stride)
+                 boxes={c: [] for c in cameras}, stride=stride,
+                 masks={c: [] for c in cameras} if segmenter is not None else {})
     for a in actions:
         ts = env.step(a)
+        masks = segmenter.masks(data) if segmenter is not None else {}
         for c in cameras:
             rep.real[c].append(ts.observation["images"][c])
             rep.boxes[c].append(list(object_boxes(model, data, c, bodies, size, margin=margin).values()))
+            if segmenter is not None:
+                rep.masks[c].append(masks[c])
         if ts.last():
             break
     rep.real = {c: np.stack(v) for c, v in rep.real.items()}
@@ -323,10 +340,11 @@ def codec_reconstruction(codec, rep: Replay, cam: str, horizons, bf16: bool) -> 
 
 
 def decision_metrics(forecast: torch.Tensor, rep: Replay, cam: str, recon: torch.Tensor, horizons) -> dict:
-    """``{str(h): {source: {psnr, ssim, mse}, "object": {"pixels", source: {psnr, mse}} | None}}``
-    for the reached horizons. ``forecast`` is float ``[T, 3, S, S]``: index ``h - 1`` predicts the
-    frame after ``h`` policy steps, ``rep.real[cam][rep.index(h)]``; ``recon`` is
-    :func:`codec_reconstruction`."""
+    """``{str(h): {source: {psnr, ssim, mse}, "object" | "object_box": {"pixels", source: {psnr,
+    mse}} | None}}`` for the reached horizons. ``forecast`` is float ``[T, 3, S, S]``: index
+    ``h - 1`` predicts the frame after ``h`` policy steps, ``rep.real[cam][rep.index(h)]``;
+    ``recon`` is :func:`codec_reconstruction`. ``"object"`` is over ``rep.masks`` (the
+    segmentation; a Replay without masks falls back to the boxes), ``"object_box"`` over the boxes."""
     from pact_rl.envs.projection import boxes_mask
 
     hs = reached(rep, horizons)
@@ -341,13 +359,15 @@ def decision_metrics(forecast: torch.Tensor, rep: Replay, cam: str, recon: torch
     out = {}
     for k, h in enumerate(hs):
         entry = {s: {"psnr": full[s][0][k], "ssim": full[s][1][k], "mse": full[s][2][k]} for s in preds}
-        mask = boxes_mask(rep.boxes[cam][rep.index(h)], size)
-        entry["object"] = None
-        if mask.any():
-            entry["object"] = {"pixels": int(mask.sum())}
-            for s, p in preds.items():
-                psnr_v, mse_v = region_psnr(p[k], real[k], mask)
-                entry["object"][s] = {"psnr": psnr_v, "mse": mse_v}
+        box = boxes_mask(rep.boxes[cam][rep.index(h)], size)
+        seg = np.asarray(rep.masks[cam][rep.index(h)], dtype=bool) if cam in rep.masks else box
+        for name, mask in (("object", seg), ("object_box", box)):
+            entry[name] = None
+            if mask.any():
+                entry[name] = {"pixels": int(mask.sum())}
+                for s, p in preds.items():
+                    psnr_v, mse_v = region_psnr(p[k], real[k], mask)
+                    entry[name][s] = {"psnr": psnr_v, "mse": mse_v}
         out[str(h)] = entry
     return out
 
@@ -401,9 +421,10 @@ def _pick(n: int, k: int) -> list[int]:
 class _Run:
     """Book-keeping of one measurement run: the per-decision records, sheet samples, arrays, timings."""
 
-    def __init__(self, cfg: ForecastQualityConfig, policy, action_mode: str, cams, replayer, bodies):
+    def __init__(self, cfg: ForecastQualityConfig, policy, action_mode: str, cams, replayer, bodies,
+                 segmenter=None):
         self.cfg, self.policy, self.action_mode, self.cams = cfg, policy, action_mode, cams
-        self.replayer, self.bodies = replayer, bodies
+        self.replayer, self.bodies, self.segmenter = replayer, bodies, segmenter
         self.codec = policy.module[2].codec  # the previews' decoder: the ceiling uses the same codec
         self.stride = policy.action_stride
         self.planned = planned_decisions(cfg.max_steps, policy.horizon * self.stride, cfg.decisions_per_episode)
@@ -419,7 +440,7 @@ class _Run:
     def measure(self, td, proposal, chunk: np.ndarray, ep: dict, decision: int) -> "Replay":
         cfg, cams = self.cfg, self.cams
         t0 = time.perf_counter()
-        rep = replay_proposal(self.replayer, td, chunk, cams, self.bodies, cfg.margin, self.stride)
+        rep = replay_proposal(self.replayer, td, chunk, cams, self.bodies, cfg.margin, self.stride, self.segmenter)
         t1 = time.perf_counter()
         forecast = {c: proposal["forecast", "image", c][0].float().cpu() for c in cams}
         recon = {c: codec_reconstruction(self.codec, rep, c, cfg.horizons, self.policy.bf16) for c in cams}
@@ -491,6 +512,7 @@ def run(cfg: ForecastQualityConfig) -> dict:
     from tqdm import tqdm
 
     from pact_rl.collectors.evaluate import write_json_atomic
+    from pact_rl.data.object_masks import ObjectSegmenter
     from pact_rl.envs.projection import task_object_bodies
     from pact_rl.envs.replay import SimReplayer
 
@@ -507,7 +529,9 @@ def run(cfg: ForecastQualityConfig) -> dict:
     replayer = SimReplayer(cfg.task, variant=cfg.variant, cameras=cams, image_size=size, action_mode=action_mode,
                            max_steps=cfg.max_steps + T)
     bodies = task_object_bodies(replayer.env.task, replayer.env.physics.model.ptr)
-    state = _Run(cfg, policy, action_mode, cams, replayer, bodies)
+    segmenter = ObjectSegmenter(replayer.env.task, replayer.env.physics.model.ptr, cams, size)
+    object_geom_names = [replayer.env.physics.model.ptr.geom(g).name for g in segmenter.geoms]
+    state = _Run(cfg, policy, action_mode, cams, replayer, bodies, segmenter)
     n_planned = len(state.planned)
     max_episodes = max(cfg.episodes, 3 * math.ceil(cfg.min_decisions / n_planned))
     bar = tqdm(total=max(cfg.episodes * n_planned, cfg.min_decisions), desc="forecast quality", unit="decision")
@@ -519,6 +543,7 @@ def run(cfg: ForecastQualityConfig) -> dict:
             i += 1
     finally:
         bar.close()
+        segmenter.close()
         replayer.close()
 
     records = state.records
@@ -529,7 +554,9 @@ def run(cfg: ForecastQualityConfig) -> dict:
                    "variant": policy.sampler.flow.config.variant,
                    "metadata": {k: policy.metadata[k] for k in ("step", "codec_fingerprint", "flow_fingerprint",
                                                                 "allocation") if k in policy.metadata}},
-        "object_bodies": list(bodies), "cameras": list(cams), "horizons": list(cfg.horizons),
+        "object_bodies": list(bodies), "object_geoms": object_geom_names,
+        "object_region": "segmentation (object geoms' pixels); object_box: projected boxes + margin",
+        "cameras": list(cams), "horizons": list(cfg.horizons),
         "planned_decisions": state.planned, "decisions": len(records), "episodes": state.episodes,
         "metrics": summarize(records, cams, cfg.horizons),
         "alignment": {"checked_frames": state.checked_frames,
@@ -579,14 +606,15 @@ def print_summary(result: dict) -> None:
           f"{result['object_bodies']}, alignment mismatches {result['alignment']['mismatched_decisions']}")
     for cam, per_h in result["metrics"].items():
         print(f"{cam}: {'h':>3} {'n':>4}  {'PSNR fc':>7} {'codec':>6} {'static':>6}  {'SSIM fc':>7} {'codec':>6}"
-              f"  {'obj n':>5} {'objPSNR fc':>10} {'codec':>6} {'static':>6}")
+              f"  {'obj n':>5} {'objPSNR fc':>10} {'codec':>6} {'static':>6}  {'box fc':>6} {'codec':>6}")
         for h, e in per_h.items():
             o = e["object"]
             print(f"{'':{len(cam) + 1}} {h:>3} {e['n']:>4}  {f(e['forecast']['psnr']['mean']):>7} "
                   f"{f(e['codec']['psnr']['mean'])} {f(e['persistence']['psnr']['mean'])}  "
                   f"{f(e['forecast']['ssim']['mean']):>7} {f(e['codec']['ssim']['mean'])}  {o['n']:>5} "
                   f"{f(o['forecast']['psnr']['mean']):>10} {f(o['codec']['psnr']['mean'])} "
-                  f"{f(o['persistence']['psnr']['mean'])}")
+                  f"{f(o['persistence']['psnr']['mean'])}  {f(e['object_box']['forecast']['psnr']['mean'])} "
+                  f"{f(e['object_box']['codec']['psnr']['mean'])}")
 
 
 def parse_args(argv: list[str] | None = None) -> ForecastQualityConfig:

@@ -9,7 +9,13 @@ held-out evaluation uses the *val* episodes' frames. Frames whose size differs f
 ``image_size`` are resized (bilinear, antialiased) once at load time.
 
 Loss: reconstruction (``loss.recon`` = "l1" | "l2") + ``loss.ssim_weight`` * (1 - SSIM) +
-``loss.kl_weight`` * KL(q(z|x) || N(0, I)) (mean over latent elements). AdamW, linear warm-up then
+``loss.kl_weight`` * KL(q(z|x) || N(0, I)) (mean over latent elements). With
+``loss.object_weight`` w > 0 the reconstruction term weighs each pixel by ``1 + w * mask`` (the mean
+over pixels and channels of ``weight * |error|`` or ``weight * error^2``): ``mask`` marks the task
+objects' pixels (the cube; peg and socket), rendered once from the recorded simulator states with
+MuJoCo's segmentation (``pact_rl.data.object_masks``, cached on disk) and grown by
+``loss.object_dilate`` px; training time only, the codec itself is unchanged. w = 0 (the default)
+is the plain loss bit for bit and renders nothing. AdamW, linear warm-up then
 cosine decay to ``optim.min_lr_ratio * lr``, gradient-norm clipping, bf16 autocast by
 ``train.bf16`` (``"auto"``, the default: on only where the device computes bf16 natively — a CPU
 with AMX or AVX512_BF16, CUDA with bf16 — ``true``, ``false``; resolved once at start, printed, and
@@ -22,8 +28,16 @@ CPU with AMX); evaluation keeps the default kernel, the faster one without a bac
 are built in a ``.partial`` directory and renamed, so a checkpoint directory is always complete;
 written every ``train.ckpt_every`` steps and at the end, the last ``train.keep_ckpts`` kept.
 ``--resume`` continues from the newest one in ``--out``. Evaluation (every ``eval.every`` steps
-and at the end) prints held-out PSNR / SSIM (``pact_rl.metrics``, own Gaussian-window SSIM) and
-writes ``<out>/samples/step-XXXXXXXX.png``: originals (top row) over reconstructions.
+and at the end) prints held-out PSNR / SSIM (``pact_rl.metrics``, own Gaussian-window SSIM) and,
+with ``eval.object_psnr`` (default on, for datasets recorded by ``pact-rl collect``), the
+object-region PSNR ``psnr_object`` (``pact_rl.metrics.masked_psnr`` over the object masks of the
+held-out frames: mean over the frames with an object in view; ``psnr_object_pooled``: PSNR of the
+squared error pooled over all their object pixels), and writes
+``<out>/samples/step-XXXXXXXX.png``: originals (top row) over reconstructions.
+
+``codec.init`` starts from the weights of an existing codec (a shipped policy name, a policy or
+``train_codec`` checkpoint directory, a ``save_codec`` path: ``pact_rl.pretrained.codec``) with its
+``CodecConfig`` (``codec.preset`` and ``codec.latent_tokens`` are then not used).
 
 Without ``--root``, ``--record-dir DIR`` records a small dataset there first with the scripted
 expert (``data.record_task``, ``data.record_episodes``, ``data.record_image_size``, libx264),
@@ -68,6 +82,7 @@ class DataConfig:
     val_fraction: float = 0.1
     split_seed: int = 0
     max_train_frames: int | None = None  # cap (a seeded random subset), None: all
+    cache_root: str | None = None        # object-mask cache (None: $PACT_RL_CACHE or ~/.cache/pact_rl)
 
 
 @dataclass
@@ -75,6 +90,8 @@ class CodecSection:
     preset: str = "tiny"                 # CodecConfig.<preset>(...): "tiny" (96 px) | "paper" (256 px)
     latent_tokens: int = 32
     overrides: dict = field(default_factory=dict)  # extra CodecConfig fields, e.g. {"image_size": 32}
+    init: str | None = None              # start from this codec's weights and config (a shipped name,
+                                         # a policy / train_codec checkpoint dir, a save_codec path)
 
 
 @dataclass
@@ -83,6 +100,8 @@ class LossConfig:
     ssim_weight: float = 0.0
     kl_weight: float = 1e-6
     sample_latents: bool = True          # decode a reparameterised sample (VAE); False: the mean
+    object_weight: float = 0.0           # w: per-pixel recon weight 1 + w * object mask (0: plain loss)
+    object_dilate: int = 0               # grow the object masks by this many px (square) for the weight
 
 
 @dataclass
@@ -125,6 +144,7 @@ class EvalConfig:
     max_frames: int = 512
     batch_size: int = 64
     sheet_images: int = 8
+    object_psnr: bool = True             # psnr_object over the held-out frames' object masks
 
 
 @dataclass
@@ -233,25 +253,90 @@ def load_frames(root: Path, episodes: list[int], cameras: list[str] | None,
     return torch.cat(chunks)
 
 
-def make_frames(cfg: TrainCodecConfig, image_size: int) -> tuple[torch.Tensor, torch.Tensor, Path]:
-    """(train frames, held-out frames, dataset root)."""
+def has_sim_states(root: Path) -> bool:
+    """Whether the dataset at ``root`` was recorded by ``pact-rl collect`` (``meta/pact_rl.json``:
+    the simulator states and env seeds the object masks are rendered from)."""
+    from pact_rl.data.record import SIM_META
+
+    return (Path(root) / SIM_META).is_file()
+
+
+def load_object_masks(root: Path, episodes: list[int], cameras: list[str] | None, image_size: int,
+                      progress: bool = False, cache_root: str | None = None) -> tuple[torch.Tensor, str]:
+    """The task objects' masks of ``episodes`` x ``cameras`` at ``image_size`` px, in
+    :func:`load_frames`' order: (bool [N, S, S], the mask cache directory's name,
+    ``object-masks-<fingerprint[:16]>``). Rendered once from the
+    recorded simulator states (``pact_rl.data.object_masks.ObjectMasks``) and cached on disk."""
+    from pact_rl.data.lerobot import open_dataset
+    from pact_rl.data.object_masks import ObjectMasks
+
+    ds = open_dataset(root)
+    masks = ObjectMasks(ds, size=image_size, cache_root=cache_root, progress=progress)
+    return torch.from_numpy(masks.stack(episodes, cameras or ds.cameras)), masks.root.name
+
+
+@dataclass
+class FrameData:
+    """What :func:`make_frame_data` loads: uint8 frames [N, 3, S, S] and, where asked for, the
+    object masks bool [N, S, S] of the same frames (``None`` otherwise)."""
+
+    train: torch.Tensor
+    val: torch.Tensor
+    root: Path
+    train_masks: torch.Tensor | None = None
+    val_masks: torch.Tensor | None = None
+    mask_cache: str | None = None
+
+
+def make_frame_data(cfg: TrainCodecConfig, image_size: int) -> FrameData:
+    """Train and held-out frames (the dataset's split, ``data.max_train_frames`` and
+    ``eval.max_frames`` subsets applied), with the train frames' object masks when
+    ``loss.object_weight`` > 0 and the held-out frames' when ``eval.object_psnr`` is on and the
+    dataset has simulator states (a dataset without them: a ``UsageError`` for ``loss.object_weight``,
+    a printed note for ``eval.object_psnr``)."""
     from pact_rl.data.split import split_episodes
+    from pact_rl.errors import UsageError
 
     root = make_dataset_root(cfg.data)
+    sim = has_sim_states(root)
+    if cfg.loss.object_weight > 0 and not sim:
+        raise UsageError("loss.object_weight", "0 for a dataset without simulator states (object masks are "
+                         f"rendered from a dataset recorded by pact-rl collect; {root} has no meta/pact_rl.json)",
+                         cfg.loss.object_weight)
     split = split_episodes(root, val_fraction=cfg.data.val_fraction, seed=cfg.data.split_seed)
-    train = load_frames(root, split.train, cfg.data.cameras, image_size)
-    val = load_frames(root, split.val, cfg.data.cameras, image_size)
-    if cfg.data.max_train_frames is not None and len(train) > cfg.data.max_train_frames:
+    data = FrameData(load_frames(root, split.train, cfg.data.cameras, image_size),
+                     load_frames(root, split.val, cfg.data.cameras, image_size), root)
+    if cfg.loss.object_weight > 0:
+        data.train_masks, data.mask_cache = load_object_masks(root, split.train, cfg.data.cameras, image_size,
+                                                              progress=True, cache_root=cfg.data.cache_root)
+    if cfg.eval.object_psnr and sim and split.val:
+        data.val_masks, data.mask_cache = load_object_masks(root, split.val, cfg.data.cameras, image_size,
+                                                            cache_root=cfg.data.cache_root)
+    elif cfg.eval.object_psnr and not sim:
+        print(f"eval.object_psnr: {root} has no simulator states (meta/pact_rl.json); no psnr_object")
+    if cfg.data.max_train_frames is not None and len(data.train) > cfg.data.max_train_frames:
         g = torch.Generator().manual_seed(cfg.data.split_seed)
-        train = train[torch.randperm(len(train), generator=g)[: cfg.data.max_train_frames]]
-    if len(val) > cfg.eval.max_frames:  # an evenly spaced subset, same every run
-        val = val[torch.linspace(0, len(val) - 1, cfg.eval.max_frames).long()]
-    return train, val, root
+        pick = torch.randperm(len(data.train), generator=g)[: cfg.data.max_train_frames]
+        data.train = data.train[pick]
+        data.train_masks = None if data.train_masks is None else data.train_masks[pick]
+    if len(data.val) > cfg.eval.max_frames:  # an evenly spaced subset, same every run
+        pick = torch.linspace(0, len(data.val) - 1, cfg.eval.max_frames).long()
+        data.val = data.val[pick]
+        data.val_masks = None if data.val_masks is None else data.val_masks[pick]
+    return data
+
+
+def make_frames(cfg: TrainCodecConfig, image_size: int) -> tuple[torch.Tensor, torch.Tensor, Path]:
+    """(train frames, held-out frames, dataset root): :func:`make_frame_data` without masks."""
+    d = make_frame_data(dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, object_weight=0.0),
+                                            eval=dataclasses.replace(cfg.eval, object_psnr=False)), image_size)
+    return d.train, d.val, d.root
 
 
 class FrameBatches:
     """Endless shuffled mini-batches of a uint8 frame tensor: a fresh seeded permutation each
-    epoch; ``state_dict`` / ``load_state_dict`` resume at the same batch."""
+    epoch; ``state_dict`` / ``load_state_dict`` resume at the same batch. ``index`` holds the
+    frame indices of the last batch (to gather per-frame extras such as object masks)."""
 
     def __init__(self, frames: torch.Tensor, batch_size: int, seed: int):
         if len(frames) == 0:
@@ -267,6 +352,7 @@ class FrameBatches:
             self.epoch, self.pos = self.epoch + 1, 0
         idx = self.perm[self.pos: self.pos + self.batch_size]
         self.pos += self.batch_size
+        self.index = idx
         return self.frames[idx]
 
     def state_dict(self) -> dict:
@@ -287,9 +373,20 @@ def make_codec_config(cfg: CodecSection):
 
 
 def make_model(cfg: CodecSection, device: str):
+    """A fresh ``TiTokVAE`` of ``make_codec_config(cfg)``, or with ``codec.init`` the codec it names
+    (``pact_rl.pretrained.codec``: weights and config), trainable, on ``device``."""
     from pact_rl.modules.codec import TiTokVAE
 
-    return TiTokVAE(make_codec_config(cfg)).to(device)
+    if cfg.init is None:
+        return TiTokVAE(make_codec_config(cfg)).to(device)
+    from pact_rl import pretrained
+    from pact_rl.errors import UsageError
+
+    if cfg.overrides:
+        raise UsageError("codec.overrides", "{} with codec.init (the initial codec brings its own config)",
+                         cfg.overrides)
+    model = pretrained.codec(cfg.init)
+    return model.requires_grad_(True).train().to(device)
 
 
 def make_optimizer(model: torch.nn.Module, cfg: OptimConfig, max_steps: int):
@@ -307,21 +404,51 @@ def to_unit(images: torch.Tensor) -> torch.Tensor:
     return images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
 
 
+def object_weight_map(masks: torch.Tensor, weight: float, dilate: int = 0) -> torch.Tensor:
+    """Per-pixel reconstruction weights ``1 + weight * mask`` float [B, 1, H, W] of bool object
+    masks [B, H, W], the masks first grown by ``dilate`` px (a (2 dilate + 1)^2 square max filter)."""
+    m = masks.unsqueeze(1).float()
+    if dilate > 0:
+        m = F.max_pool2d(m, 2 * dilate + 1, stride=1, padding=dilate)
+    return 1.0 + weight * m
+
+
 def make_loss(cfg: LossConfig):
-    """loss_fn(out, images) -> (total, dict of float terms)."""
+    """loss_fn(out, images, masks=None) -> (total, dict of float terms).
+
+    ``masks``: the batch's object masks bool [B, H, W], required when ``loss.object_weight`` > 0
+    (the reconstruction term is then ``mean(object_weight_map(masks) * error)``; the terms add
+    ``object_pixels``, the fraction of weighted pixels); ignored at weight 0, where the loss is
+    the plain one."""
+    from pact_rl.errors import UsageError
     from pact_rl.metrics import ssim
 
     if cfg.recon not in ("l1", "l2"):
         raise ValueError(f"loss.recon must be 'l1' or 'l2', got {cfg.recon!r}")
+    w = cfg.object_weight
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+        raise UsageError("loss.object_weight", "a finite number >= 0", w)
+    d = cfg.object_dilate
+    if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+        raise UsageError("loss.object_dilate", "an integer >= 0 (pixels)", d)
 
-    def loss_fn(out: dict, images: torch.Tensor):
+    def loss_fn(out: dict, images: torch.Tensor, masks: torch.Tensor | None = None):
         target = to_unit(images)
         recon = out["recon"].float()
-        rec = F.l1_loss(recon, target) if cfg.recon == "l1" else F.mse_loss(recon, target)
+        terms = {}
+        if w > 0:
+            if masks is None:
+                raise ValueError("loss_fn: loss.object_weight > 0 needs the batch's object masks (masks=None)")
+            weight = object_weight_map(masks.to(recon.device), float(w), d)
+            err = (recon - target).abs() if cfg.recon == "l1" else (recon - target).pow(2)
+            rec = (weight * err).mean()
+            terms["object_pixels"] = float((weight > 1).float().mean())
+        else:
+            rec = F.l1_loss(recon, target) if cfg.recon == "l1" else F.mse_loss(recon, target)
         mean, logvar = out["mean"].float(), out["logvar"].float()
         kl = 0.5 * (mean.pow(2) + logvar.exp() - 1.0 - logvar).mean()
         total = rec + cfg.kl_weight * kl
-        terms = {"recon": rec.item(), "kl": kl.item()}
+        terms.update(recon=rec.item(), kl=kl.item())
         if cfg.ssim_weight > 0:
             s = ssim(recon.clamp(0, 1), target).mean()
             total = total + cfg.ssim_weight * (1.0 - s)
@@ -351,9 +478,12 @@ def reconstruct(model, images: torch.Tensor, batch_size: int, device: str, bf16:
     return torch.cat(outs) if outs else torch.empty(0)
 
 
-def evaluate(model, images: torch.Tensor, cfg: TrainCodecConfig, step: int) -> dict:
-    """Held-out PSNR / SSIM (means over images) and the contact sheet PNG."""
-    from pact_rl.metrics import psnr, ssim
+def evaluate(model, images: torch.Tensor, cfg: TrainCodecConfig, step: int,
+             masks: torch.Tensor | None = None) -> dict:
+    """Held-out PSNR / SSIM (means over images), with ``masks`` (bool [N, S, S]) the object-region
+    PSNR (``pact_rl.metrics.object_psnr_summary``: ``psnr_object``, ``psnr_object_pooled``,
+    ``object_frames``, ``object_pixels``), and the contact sheet PNG."""
+    from pact_rl.metrics import object_psnr_summary, psnr, ssim
 
     if len(images) == 0:
         return {}
@@ -365,8 +495,18 @@ def evaluate(model, images: torch.Tensor, cfg: TrainCodecConfig, step: int) -> d
     pick = torch.linspace(0, len(images) - 1, n).round().long()  # spread over episodes and cameras
     sheet = Path(cfg.out) / "samples" / f"step-{step:08d}.png"
     write_contact_sheet(sheet, target[pick], recon[pick])
-    return {"step": step, "psnr": float(p[torch.isfinite(p)].mean()) if torch.isfinite(p).any()
-            else math.inf, "ssim": float(s.mean()), "frames": len(images), "sheet": str(sheet)}
+    out = {"step": step, "psnr": float(p[torch.isfinite(p)].mean()) if torch.isfinite(p).any()
+           else math.inf, "ssim": float(s.mean()), "frames": len(images), "sheet": str(sheet)}
+    if masks is not None:
+        out.update(object_psnr_summary(recon, target, masks))
+    return out
+
+
+def _eval_line(evals: dict) -> str:
+    line = f"held-out PSNR {evals.get('psnr', float('nan')):.2f} dB SSIM {evals.get('ssim', float('nan')):.4f}"
+    if evals.get("psnr_object") is not None:
+        line += f" object PSNR {evals['psnr_object']:.2f} dB ({evals['object_frames']} frames)"
+    return line
 
 
 def write_contact_sheet(path: Path, originals: torch.Tensor, recons: torch.Tensor) -> None:
@@ -439,14 +579,23 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
     (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
     print(f"precision: {precision.reason}")
 
+    loss_fn = make_loss(cfg.loss)  # checks the loss settings before anything is loaded
     model = make_model(cfg.codec, cfg.train.device)
     image_size = model.config.image_size
-    train_frames, val_frames, root = make_frames(cfg, image_size)
+    data = make_frame_data(cfg, image_size)
+    train_frames, val_frames, root = data.train, data.val, data.root
     print(f"dataset {root}: {len(train_frames)} train / {len(val_frames)} held-out frames "
-          f"at {image_size} px; codec {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M params")
+          f"at {image_size} px; codec {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M params"
+          + (f" (from {cfg.codec.init})" if cfg.codec.init else ""))
+    object_record = {"object_weight": cfg.loss.object_weight, "object_dilate": cfg.loss.object_dilate,
+                     "eval_object_psnr": data.val_masks is not None, "mask_cache": data.mask_cache,
+                     "train_object_pixel_fraction": None if data.train_masks is None
+                     else float(data.train_masks.float().mean())}
+    if data.train_masks is not None:
+        print(f"object-weighted loss: w = {cfg.loss.object_weight}, dilate {cfg.loss.object_dilate} px; object "
+              f"pixels {100 * object_record['train_object_pixel_fraction']:.3f}% of the train frames' pixels")
     batches = FrameBatches(train_frames, cfg.train.batch_size, cfg.train.seed)
     opt, sched = make_optimizer(model, cfg.optim, cfg.train.max_steps)
-    loss_fn = make_loss(cfg.loss)
 
     step = 0
     if resume:
@@ -461,7 +610,8 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
     record_file = out / "run.json"  # one entry per invocation (the first run, then every --resume)
     runs = json.loads(record_file.read_text())["runs"] if resume and record_file.exists() else []
     runs.append({"precision": precision.as_dict(), **training.machine_record(),
-                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "resumed_from_step": step if resume else None})
+                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "resumed_from_step": step if resume else None,
+                 "codec_init": training.portable_record(cfg.codec.init), "objects": object_record})
     record_file.write_text(json.dumps({"runs": runs}, indent=2) + "\n")
 
     metrics_log = out / "metrics.jsonl"
@@ -476,7 +626,8 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
         images = batches.next().to(cfg.train.device)
         with autocast(cfg.train.device, cfg.train.bf16, cfg.train.sdpa_backend):
             out_d = forward(images, sample=cfg.loss.sample_latents)  # backward: the same kernels
-        loss, terms = loss_fn(out_d, images)  # loss terms in fp32
+        masks = None if data.train_masks is None else data.train_masks[batches.index]
+        loss, terms = loss_fn(out_d, images, masks)  # loss terms in fp32
         opt.zero_grad(set_to_none=True)
         loss.backward()
         terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(),
@@ -496,9 +647,8 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
         if cfg.train.ckpt_every and step % cfg.train.ckpt_every == 0:
             ckpt = save_checkpoint(cfg, model, opt, sched, batches, step)
         if cfg.eval.every and step % cfg.eval.every == 0 and step < cfg.train.max_steps:
-            evals = evaluate(model, val_frames, cfg, step)
-            bar.write(f"step {step}: held-out PSNR {evals.get('psnr', float('nan')):.2f} dB "
-                      f"SSIM {evals.get('ssim', float('nan')):.4f}")
+            evals = evaluate(model, val_frames, cfg, step, data.val_masks)
+            bar.write(f"step {step}: {_eval_line(evals)}")
             with metrics_log.open("a") as f:
                 f.write(json.dumps({"eval": evals}) + "\n")
     bar.close()
@@ -506,10 +656,9 @@ def main(cfg: TrainCodecConfig, resume: bool = False) -> dict:
 
     if ckpt is None or ckpt.name != f"step-{step:08d}":
         ckpt = save_checkpoint(cfg, model, opt, sched, batches, step)
-    evals = evaluate(model, val_frames, cfg, step)
+    evals = evaluate(model, val_frames, cfg, step, data.val_masks)
     if evals:
-        print(f"final step {step}: held-out PSNR {evals['psnr']:.2f} dB SSIM {evals['ssim']:.4f} "
-              f"({evals['frames']} frames) sheet {evals['sheet']}")
+        print(f"final step {step}: {_eval_line(evals)} ({evals['frames']} frames) sheet {evals['sheet']}")
         with metrics_log.open("a") as f:
             f.write(json.dumps({"eval": evals}) + "\n")
     print(f"checkpoint {ckpt}; {images_per_s:.1f} train images/s")

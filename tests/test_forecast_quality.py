@@ -210,9 +210,16 @@ def test_recipe_writes_the_metrics_json(result, policy_dir):
         for src in ("forecast", "codec", "persistence"):
             assert 0 < e[src]["psnr"]["mean"] <= 100 and -1 <= e[src]["ssim"]["mean"] <= 1
             assert e[src]["psnr"]["psnr_of_mean_mse"] is not None
-        assert e["object"]["n"] == 2 and e["object"]["pixels"]["mean"] > 0
-        for src in ("forecast", "codec", "persistence"):
-            assert 0 < e["object"][src]["psnr"]["mean"] <= 100
+        for region in ("object", "object_box"):
+            assert e[region]["n"] == 2 and e[region]["pixels"]["mean"] > 0
+            for src in ("forecast", "codec", "persistence"):
+                assert 0 < e[region][src]["psnr"]["mean"] <= 100
+        # the segmentation region is the cube's pixels, inside its (margin-grown) box
+        assert e["object"]["pixels"]["mean"] < e["object_box"]["pixels"]["mean"]
+    assert data["object_geoms"] == ["red_box"]
+    for rec in data["records"]:
+        for h, m in rec["cameras"][CAM].items():
+            assert m["object"]["pixels"] <= m["object_box"]["pixels"], h
 
 
 def test_recipe_writes_the_sheet(result):
@@ -252,6 +259,46 @@ def test_reality_equals_a_fresh_env_rollout_from_the_same_state(result):
         td["action"] = torch.as_tensor(arr["actions"][0, h])
         td = fresh.step(td)["next"]
         np.testing.assert_array_equal(td["observation", "image", CAM].permute(1, 2, 0).numpy(), arr[f"real.{CAM}"][0, h])
+
+
+def test_object_region_is_the_segmentation_of_the_real_frame(result, policy_dir):
+    """The JSON's object-region codec PSNR at h is masked_psnr(decode(encode(real)), real, mask) with
+    the mask re-rendered here: MuJoCo's segmentation of a fresh env restored to the decision's
+    state and stepped by the same h actions, marking the cube's geom."""
+    from pact_rl.data.object_masks import ObjectSegmenter
+    from pact_rl.envs import make_dm_env
+    from pact_rl.metrics import masked_psnr
+    from pact_rl.modules.codec import load_codec
+
+    out, _ = result
+    data = json.loads((out / "forecast_quality.json").read_text())
+    arr = np.load(out / "decisions.npz")
+    codec = load_codec(policy_dir / "codec").eval()
+    env = make_dm_env(TASK, cameras=(CAM,), image_size=SIZE, max_steps=1000)
+    seg = ObjectSegmenter(env.task, env.physics.model.ptr, (CAM,), SIZE)
+    try:
+        for k, rec in enumerate(data["records"]):
+            env.reset_to_episode(int(arr["episode_seed"][k]))
+            env.restore(replace(env.snapshot(), physics_state=arr["sim_state"][k], step_count=int(arr["step"][k])))
+            for h in range(1, 9):
+                env.step(arr["actions"][k, h - 1])
+                if h not in (4, 8):
+                    continue
+                mask = torch.from_numpy(seg.masks(env.physics.data.ptr)[CAM])
+                got = rec["cameras"][CAM][str(h)]["object"]
+                assert mask.any() and got["pixels"] == int(mask.sum())
+                real = torch.from_numpy(arr[f"real.{CAM}"][k, h - 1]).permute(2, 0, 1)[None]
+                with torch.no_grad():
+                    recon = codec.decode(codec.encode(real)[0])
+                want = min(fq_cap(), float(masked_psnr(recon, real, mask[None])))
+                assert got["codec"]["psnr"] == pytest.approx(want, abs=1e-3)
+    finally:
+        seg.close()
+        env.close()
+
+
+def fq_cap():
+    return _load("forecast_quality").PSNR_CAP_DB
 
 
 def test_codec_ceiling_is_measured_on_the_real_frame_at_h(result, policy_dir):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from pact_rl.metrics import psnr, psnr_from_mse, ssim
 
@@ -96,6 +97,111 @@ def test_ssim_is_float32_under_bf16_autocast():
     assert torch.isfinite(low).all() and low.dtype == torch.float32
 
 
+def test_masked_psnr_known_answers():
+    """Errors only inside the mask: the masked PSNR is that error's; outside only: inf; empty
+    mask: NaN; pooled over a batch weighs every masked pixel once."""
+    from pact_rl.metrics import masked_mse, masked_psnr, object_psnr_summary, pooled_masked_psnr
+
+    x = torch.full((2, 3, 8, 8), 0.5)
+    mask = torch.zeros(2, 8, 8, dtype=torch.bool)
+    mask[0, 2:4, 2:4] = True           # 4 pixels
+    mask[1, 0:4, 0:4] = True           # 16 pixels
+    y = x.clone()
+    y[0, :, 2:4, 2:4] += 0.1           # MSE 0.01 on image 0's mask -> 20 dB
+    y[1, :, 0:4, 0:4] += 0.01          # MSE 1e-4 on image 1's mask -> 40 dB
+    y[:, :, 6:, 6:] = 0.0              # big errors outside both masks: not counted
+    p = masked_psnr(y, x, mask)
+    assert p.tolist() == pytest.approx([20.0, 40.0], abs=1e-4)
+    mse, pixels = masked_mse(y, x, mask)
+    assert pixels.tolist() == [4, 16] and mse.tolist() == pytest.approx([1e-2, 1e-4], rel=1e-4)
+    # pooled: (4 * 0.01 + 16 * 1e-4) / 20 px = 0.00208
+    assert pooled_masked_psnr(y, x, mask) == pytest.approx(10 * math.log10(1 / 0.00208), abs=1e-3)
+    assert masked_psnr(y[0], x[0], mask[0]).shape == (1,)  # one image [C, H, W] + mask [H, W]
+    off = torch.zeros(8, 8, dtype=torch.bool)
+    off[0, 0] = True
+    assert torch.isinf(masked_psnr(x[:1], x[:1], off)).all()
+    assert torch.isnan(masked_psnr(x[:1], y[:1], torch.zeros(1, 8, 8, dtype=torch.bool))).all()
+    s = object_psnr_summary(y, x, torch.stack([mask[0], torch.zeros(8, 8, dtype=torch.bool)]))
+    assert s["object_frames"] == 1 and s["psnr_object"] == pytest.approx(20.0, abs=1e-4)
+    assert s["object_pixels"] == 4.0
+    assert object_psnr_summary(y, x, torch.zeros(2, 8, 8, dtype=torch.bool))["psnr_object"] is None
+    with pytest.raises(ValueError, match=r"mask: expected shape \[B, H, W\] = \[2, 8, 8\]"):
+        masked_psnr(y, x, mask[:, :4])
+    with pytest.raises(ValueError, match="mask: expected a bool tensor"):
+        masked_psnr(y, x, mask.float())
+
+
+# ------------------------------------------------------------------------------------- object loss
+def _batch(seed=0, n=4, size=16):
+    g = torch.Generator().manual_seed(seed)
+    images = (torch.rand(n, 3, size, size, generator=g) * 255).round().to(torch.uint8)
+    out = {"recon": torch.rand(n, 3, size, size, generator=g), "mean": torch.randn(n, 8, 4, generator=g),
+           "logvar": torch.randn(n, 8, 4, generator=g) - 4}
+    masks = torch.zeros(n, size, size, dtype=torch.bool)
+    masks[:, 5:8, 6:10] = True
+    return out, images, masks
+
+
+@pytest.mark.parametrize("recon", ["l1", "l2"])
+def test_object_weight_zero_is_the_plain_loss_bit_for_bit(train_codec, recon):
+    """loss.object_weight = 0 (the default) gives today's loss exactly, masks or not."""
+    from pact_rl.metrics import ssim
+
+    out, images, masks = _batch()
+    cfg = train_codec.LossConfig(recon=recon, ssim_weight=0.1)
+    assert cfg.object_weight == 0.0 and cfg.object_dilate == 0
+    target = images.float() / 255.0
+    rec = F.l1_loss(out["recon"], target) if recon == "l1" else F.mse_loss(out["recon"], target)
+    kl = 0.5 * (out["mean"].pow(2) + out["logvar"].exp() - 1.0 - out["logvar"]).mean()
+    want = rec + cfg.kl_weight * kl + 0.1 * (1.0 - ssim(out["recon"].clamp(0, 1), target).mean())
+    loss_fn = train_codec.make_loss(cfg)
+    for m in (None, masks):
+        total, terms = loss_fn(out, images, m)
+        assert torch.equal(total, want) and "object_pixels" not in terms
+
+
+@pytest.mark.parametrize("recon", ["l1", "l2"])
+def test_object_weight_scales_the_error_on_object_pixels(train_codec, recon):
+    """A reconstruction wrong only on object pixels: its reconstruction term scales by (1 + w);
+    wrong only elsewhere: unchanged; the gradient on object pixels is (1 + w) times the plain one."""
+    out, images, masks = _batch()
+    target = images.float() / 255.0
+    w = 20.0
+    plain = train_codec.make_loss(train_codec.LossConfig(recon=recon, kl_weight=0.0))
+    weighted = train_codec.make_loss(train_codec.LossConfig(recon=recon, kl_weight=0.0, object_weight=w))
+    for where, factor in ((masks, 1.0 + w), (~masks, 1.0)):
+        recon_img = target.clone()
+        recon_img[where.unsqueeze(1).expand_as(target)] += 0.05
+        o = {**out, "recon": recon_img.requires_grad_(True)}
+        l0, _ = plain(o, images, masks)
+        g0, = torch.autograd.grad(l0, o["recon"])
+        l1, terms = weighted(o, images, masks)
+        g1, = torch.autograd.grad(l1, o["recon"])
+        assert l1.item() == pytest.approx(factor * l0.item(), rel=1e-5)
+        inside = masks.unsqueeze(1).expand_as(target)
+        assert torch.allclose(g1[inside], (1 + w) * g0[inside]) and torch.allclose(g1[~inside], g0[~inside])
+        assert terms["object_pixels"] == pytest.approx(masks.float().mean().item())
+    with pytest.raises(ValueError, match="needs the batch's object masks"):
+        weighted(out, images, None)
+
+
+def test_object_dilate_grows_the_weighted_region(train_codec):
+    masks = torch.zeros(1, 9, 9, dtype=torch.bool)
+    masks[0, 4, 4] = True
+    wmap = train_codec.object_weight_map(masks, 3.0, dilate=1)
+    assert wmap.shape == (1, 1, 9, 9) and (wmap[0, 0, 3:6, 3:6] == 4.0).all() and wmap.sum() == 81 + 3 * 9
+    assert train_codec.object_weight_map(masks, 3.0).sum() == 81 + 3
+
+
+def test_object_loss_settings_are_checked(train_codec):
+    from pact_rl.errors import UsageError
+
+    with pytest.raises(UsageError, match="^loss.object_weight: expected a finite number >= 0, got -1"):
+        train_codec.make_loss(train_codec.LossConfig(object_weight=-1.0))
+    with pytest.raises(UsageError, match="^loss.object_dilate: expected an integer >= 0"):
+        train_codec.make_loss(train_codec.LossConfig(object_weight=1.0, object_dilate=1.5))
+
+
 # ------------------------------------------------------------------------------------- config
 def test_config_file_matches_dataclass(train_codec):
     on_file = json.loads((RECIPES / "train_codec.json").read_text())
@@ -146,6 +252,61 @@ def test_train_smoke_and_resume(train_codec, dataset, tmp_path, capsys):
     steps = [json.loads(line)["train"]["step"] for line in (out / "metrics.jsonl").read_text().splitlines()
              if "train" in json.loads(line)]
     assert steps == [1, 2, 3, 4, 5]  # the resumed run continued at step 4
+
+
+def test_train_with_object_weight_records_it(train_codec, dataset, tmp_path, capsys):
+    """A CI-sized run with loss.object_weight > 0: masks rendered once (cached under
+    data.cache_root), the weighted loss logged, held-out psnr_object reported, and the setting in
+    run.json; a second run reuses the masks."""
+    out = tmp_path / "obj"
+    args = ["--root", str(dataset), *TINY, "--set", "loss.object_weight=20", "--set", "loss.object_dilate=1",
+            "--set", f"data.cache_root={tmp_path / 'cache'}", "--max-steps", "2"]
+    r = train_codec.cli([*args, "--out", str(out)])
+    assert r["step"] == 2 and math.isfinite(r["train"]["loss"]) and 0 < r["train"]["object_pixels"] < 0.2
+    ev = r["eval"]
+    assert ev["object_frames"] > 0 and math.isfinite(ev["psnr_object"]) and math.isfinite(ev["psnr_object_pooled"])
+    assert ev["object_pixels"] >= 1
+    rec = json.loads((out / "run.json").read_text())["runs"][0]["objects"]
+    assert rec["object_weight"] == 20 and rec["object_dilate"] == 1 and rec["eval_object_psnr"]
+    assert rec["mask_cache"].startswith("object-masks-") and 0 < rec["train_object_pixel_fraction"] < 0.05
+    assert json.loads((out / "config.json").read_text())["loss"]["object_weight"] == 20
+    cache = tmp_path / "cache" / rec["mask_cache"]
+    files = sorted(p.relative_to(cache).as_posix() for p in cache.rglob("*.npy"))
+    assert files == [f"{cam}/episode_00000{e}.npy" for cam in ("left_wrist", "top") for e in (0, 1)]
+    text = capsys.readouterr().out
+    assert "object-weighted loss: w = 20" in text and "object PSNR" in text
+    stamp = {f: (cache / f).stat().st_mtime_ns for f in files}
+    train_codec.cli([*args, "--out", str(tmp_path / "obj2"), "--max-steps", "1"])
+    assert {f: (cache / f).stat().st_mtime_ns for f in files} == stamp  # rendered once
+
+
+def test_object_weight_needs_simulator_states(train_codec, dataset, tmp_path):
+    import shutil
+
+    from pact_rl.errors import UsageError
+
+    bare = tmp_path / "bare"
+    shutil.copytree(dataset, bare)
+    (bare / "meta" / "pact_rl.json").unlink()
+    with pytest.raises(UsageError, match="^loss.object_weight: expected 0 for a dataset without simulator states"):
+        train_codec.cli(["--root", str(bare), "--out", str(tmp_path / "r"), *TINY, "--set", "loss.object_weight=5",
+                         "--max-steps", "1"])
+
+
+def test_codec_init_starts_from_a_codec(train_codec, dataset, tmp_path):
+    """codec.init loads the codec's weights and config (here a train_codec checkpoint)."""
+    from pact_rl.errors import UsageError
+    from pact_rl.modules.codec import codec_fingerprint, load_codec
+
+    first = train_codec.cli(["--root", str(dataset), "--out", str(tmp_path / "a"), *TINY, "--max-steps", "1"])
+    init = Path(first["checkpoint"])
+    cfg, _ = train_codec.parse_config(["--root", str(dataset), "--set", f"codec.init={init}"])
+    model = train_codec.make_model(cfg.codec, "cpu")
+    start = load_codec(init / "codec")
+    assert codec_fingerprint(model) == codec_fingerprint(start) and model.training
+    assert all(p.requires_grad for p in model.parameters())
+    with pytest.raises(UsageError, match="^codec.overrides: expected {} with codec.init"):
+        train_codec.make_model(train_codec.CodecSection(init=str(init), overrides={"depth": 1}), "cpu")
 
 
 def test_resume_is_exact(train_codec, dataset, tmp_path):

@@ -81,14 +81,18 @@ class MultiCameraRenderer:
             cam.fixedcamid = cid
             self._cams.append(cam)
 
+    def _make_current(self) -> None:
+        """Create the GL context on first use, else make it current (another renderer may have been)."""
+        if self._ctx is None:
+            self._init_gl()
+        else:
+            self._ctx.make_current()
+
     def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """One image per camera, H×W×3 uint8, rows top to bottom (fresh arrays)."""
         if not self.cameras:
             return {}
-        if self._ctx is None:
-            self._init_gl()
-        else:
-            self._ctx.make_current()  # another renderer may have been current since
+        self._make_current()
         s = self.size
         for i, cam in enumerate(self._cams):
             mujoco.mjv_updateScene(self._model, data, self._opt, self._pert, cam,
@@ -107,3 +111,53 @@ class MultiCameraRenderer:
 
     def __getstate__(self):
         raise TypeError("MultiCameraRenderer holds a GL context and cannot be pickled")
+
+
+class SegmentationRenderer(MultiCameraRenderer):
+    """Renders ``cameras`` of ``model`` at ``size``×``size`` as MuJoCo segmentation images: per pixel
+    the id of the geom drawn there (int32, ``-1`` for the background and for anything that is not
+    a model geom), rows top to bottom.
+
+    The same fast settings and visual geom groups (0, 1, 2) as :class:`MultiCameraRenderer`, so a
+    pixel's geom is the one whose colour the RGB renderer puts there (no multisampling: every
+    pixel belongs to exactly one geom). Segmentation is MuJoCo's ``mjRND_SEGMENT`` +
+    ``mjRND_IDCOLOR`` (each drawn geom coloured ``segid + 1``, no lighting), decoded through the
+    scene's ``segid -> (objtype, objid)`` table after each camera's ``mjv_updateScene``.
+    """
+
+    def _init_gl(self) -> None:
+        super()._init_gl()
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+
+    def _segid_to_geom(self) -> np.ndarray:
+        """``lut[segid + 1]`` = geom id of the scene's current geoms (``-1``: background, decor)."""
+        lut = np.full(self._scene.ngeom + 1, -1, dtype=np.int32)
+        geom_type = mujoco.mjtObj.mjOBJ_GEOM
+        for i in range(self._scene.ngeom):
+            g = self._scene.geoms[i]
+            if g.segid >= 0 and g.objtype == geom_type:
+                lut[g.segid + 1] = g.objid
+        return lut
+
+    def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """One geom-id image per camera, ``[H, W]`` int32 (fresh arrays); ``-1``: no geom."""
+        if not self.cameras:
+            return {}
+        self._make_current()
+        s = self.size
+        luts = []
+        for i, cam in enumerate(self._cams):
+            mujoco.mjv_updateScene(self._model, data, self._opt, self._pert, cam,
+                                   mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+            luts.append(self._segid_to_geom())
+            mujoco.mjr_render(mujoco.MjrRect(i * s, 0, s, s), self._scene, self._con)
+        mujoco.mjr_readPixels(self._buffer, None, mujoco.MjrRect(0, 0, self._buffer.shape[1], s),
+                              self._con)
+        flipped = self._buffer[::-1].astype(np.int64)  # OpenGL rows are bottom to top
+        seg = flipped[..., 0] | (flipped[..., 1] << 8) | (flipped[..., 2] << 16)  # segid + 1; 0: background
+        out = {}
+        for i, name in enumerate(self.cameras):
+            ids, lut = seg[:, i * s:(i + 1) * s], luts[i]
+            out[name] = np.where(ids < len(lut), lut[np.minimum(ids, len(lut) - 1)], -1).astype(np.int32)
+        return out
