@@ -347,9 +347,14 @@ def recorded_env(root) -> dict | None:
     return env if isinstance(env, dict) else None
 
 
+def env_task(env: dict) -> str:
+    """``task variant action_mode`` of an ``env`` record."""
+    return " ".join(str(env[k]) for k in ("task", "variant", "action_mode") if env.get(k))
+
+
 def env_line(env: dict) -> str:
     """``task variant action_mode`` of an ``env`` record, with its action noise where it has one."""
-    line = " ".join(str(env[k]) for k in ("task", "variant", "action_mode") if env.get(k))
+    line = env_task(env)
     sigma = env.get("action_noise")
     if isinstance(sigma, (int, float)) and not isinstance(sigma, bool) and sigma > 0:
         line += f", action noise σ={sigma:g} rad"
@@ -368,7 +373,7 @@ def cmd_dataset_info(args) -> int:
         return 0
     print(f"dataset:  {info['root']} (LeRobot {info['codebase_version']})")
     if env is not None:
-        print(f"recorded: {' '.join(str(env[k]) for k in ('task', 'variant', 'action_mode') if env.get(k))}")
+        print(f"recorded: {env_task(env)}")
         sigma = env.get("action_noise")
         if isinstance(sigma, (int, float)) and not isinstance(sigma, bool):  # recorded since --action-noise
             print("noise:    " + (f"action noise σ={sigma:g} rad per arm joint (noise seed "

@@ -271,13 +271,10 @@ class LandingSchedule:
         self.steps, self.elapsed_before = int(state["steps"]), float(state["elapsed_s"])
         self.warm_progress, self.base_lrs = state["warm_progress"], list(state["base_lrs"])
         self._t0 = None
-        for g, lr in zip(self.optimizer.param_groups, self.base_lrs):
-            g["initial_lr"] = lr
-        self._apply()
-        if self._last_lr != list(state["_last_lr"]):  # time-limited: the lr follows the clock, exact only by steps
-            self._last_lr = list(state["_last_lr"])
-            for g, lr in zip(self.optimizer.param_groups, self._last_lr):
-                g["lr"] = lr
+        # the lr the saved run would have used next (a time-limited lr followed the clock at saving)
+        self._last_lr = list(state["_last_lr"])
+        for g, base, lr in zip(self.optimizer.param_groups, self.base_lrs, self._last_lr):
+            g["initial_lr"], g["lr"] = base, lr
 
 
 # --------------------------------------------------------------------------------------------- EMA

@@ -53,34 +53,32 @@ def training_progress(checkpoint: str | None) -> dict:
             "windows_seen": step * batch if batch else None}
 
 
-LAYOUT_KEYS = {"transfer_cube": "box_xyz", "insertion": "peg_xyz"}  # the object whose start the bins follow
+# per task: the object whose start the bins follow, and the task's attributes of its x and y ranges
+LAYOUTS = {"transfer_cube": ("box_xyz", "X", "Y"), "insertion": ("peg_xyz", "PEG_X", "Y")}
 
 
 def layout_bins(info: dict, bins: int = 4) -> dict | None:
     """Success per equal-width bin of the object's start x and y over the task's placement range:
     ``{"key", "x_edges", "y_edges", "x": [[successes, episodes], ...], "y": [...]}``; None for a
-    task without a single object layout (``LAYOUT_KEYS``)."""
+    task without a single object layout (``LAYOUTS``)."""
     import numpy as np
 
     cfg = info.get("config", {})
-    key = LAYOUT_KEYS.get(cfg.get("task"))
-    if key is None:
+    if cfg.get("task") not in LAYOUTS:
         return None
+    key, x_attr, y_attr = LAYOUTS[cfg["task"]]
     from pact_rl.envs.registry import make_dm_env
 
     env = make_dm_env(cfg["task"], variant=cfg.get("variant", "clean"), cameras=("top",), image_size=32)
     try:
         xyz = np.array([env.task.episode_params(e["episode_seed"])[key][:2] for e in info["episodes"]])
-        ranges = [getattr(env.task, a, None) for a in ("X", "Y")]
+        ranges = [getattr(env.task, x_attr), getattr(env.task, y_attr)]
     finally:
         env.close()
-    if cfg.get("task") == "insertion":  # the peg's range is the first of the pair
-        ranges = [getattr(env.task, "PEG_X", None), getattr(env.task, "Y", None)]
     ok = np.array([bool(e["success"]) for e in info["episodes"]])
     out = {"key": key}
     for axis, name in enumerate("xy"):
-        lo, hi = ranges[axis] if ranges[axis] is not None else (xyz[:, axis].min(), xyz[:, axis].max())
-        edges = np.linspace(lo, hi, bins + 1)
+        edges = np.linspace(*ranges[axis], bins + 1)
         which = np.clip(np.searchsorted(edges, xyz[:, axis], side="right") - 1, 0, bins - 1)
         out[f"{name}_edges"] = [round(float(v), 4) for v in edges]
         out[name] = [[int(ok[which == b].sum()), int((which == b).sum())] for b in range(bins)]
