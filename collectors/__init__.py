@@ -15,7 +15,9 @@ Where things live (``pact_rl.collectors.<file>``):
 * ``eval_info``   — what it writes: aggregates, LeRobot's summary, provenance, ``write_json_atomic``;
 * ``diagnostics`` — saved proposals and the FA/FR review diagnostics;
 * ``harvest``     — ``harvest_proposals``: a policy's own proposals from w/o-PR episodes, with decoded
-  previews and replay labels (the diagnostic set and the learned reviewer's training data).
+  previews and replay labels (the diagnostic set and the learned reviewer's training data);
+* ``dagger``      — ``collect_dagger``: a policy's rollouts labelled by the scripted expert re-planned
+  from every visited state, written as a LeRobot dataset (one DAgger round's data).
 
 The reviewers themselves (``VLMReviewer``, ``ReplayReviewer``) are TensorDict-side modules in
 ``pact_rl.modules.reviewers``. Names are imported lazily on first use; ``pact_rl.collectors.evaluate``
@@ -39,5 +41,6 @@ _EXPORTS = {
     "evaluate": ("evaluate", "EvalConfig"),
     "diagnostics": ("diagnose_review", "save_proposal", "load_proposals", "make_expert_proposals"),
     "harvest": ("harvest_proposals", "HarvestingProposer"),
+    "dagger": ("collect_dagger", "label_rollout", "rollout_policy"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -347,6 +347,16 @@ def recorded_env(root) -> dict | None:
     return env if isinstance(env, dict) else None
 
 
+def recorded_dagger(root) -> dict | None:
+    """The ``dagger`` record of a dataset ``collect_dagger`` wrote (the policy its rollouts ran,
+    and per episode its seed, success and re-plans), else ``None``."""
+    try:
+        rec = json.loads((Path(root) / "meta" / "pact_rl.json").read_text()).get("dagger")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
 def env_task(env: dict) -> str:
     """``task variant action_mode`` of an ``env`` record."""
     return " ".join(str(env[k]) for k in ("task", "variant", "action_mode") if env.get(k))
@@ -368,6 +378,9 @@ def cmd_dataset_info(args) -> int:
     env = recorded_env(args.root)
     if env is not None:  # recorded by pact-rl collect: the task, and the action noise of the recording
         info["env"] = env
+    dagger = recorded_dagger(args.root)
+    if dagger is not None:  # collect_dagger's rollouts: the policy that acted, the expert's labels
+        info["dagger"] = dagger
     if args.json is True:
         emit_json(info, True)
         return 0
@@ -379,6 +392,11 @@ def cmd_dataset_info(args) -> int:
             print("noise:    " + (f"action noise σ={sigma:g} rad per arm joint (noise seed "
                                   f"{env.get('noise_seed', 0)}; the executed commands in sim.action)"
                                   if sigma > 0 else "none (the expert's commands as executed)"))
+    if dagger is not None:
+        eps = dagger.get("episodes") or []
+        print(f"dagger:   rollouts of {dagger.get('policy')} (Full, {len(eps)} episodes, "
+              f"{sum(bool(e.get('success')) for e in eps)} successes, {sum(len(e.get('replans') or []) for e in eps)} "
+              "expert re-plans); action = the expert's label, sim.action = the policy's command")
     print(f"episodes: {info['episodes']}   frames: {info['frames']}   fps: {info['fps']}")
     print(f"cameras:  {', '.join(info['cameras']) or '-'}")
     print(f"tasks ({len(info['tasks'])}):")

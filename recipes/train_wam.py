@@ -10,6 +10,20 @@ weights — the codec encoder's patch grid (the history encoder's CPU feature ba
 codec's posterior means (the visual flow targets). Actions and latents are normalized with
 mean/std ``Normalizer``s fitted on the train split (saved with every checkpoint).
 
+More training data (a DAgger round): ``--extra-root DATASET`` (repeatable, ``data.extra_roots``)
+adds datasets whose every episode is a training episode. Each must have the run's cameras, fps,
+action and state dims, and gets its own feature caches. One ``ConcatFrameSource`` serves them after
+``--root``'s episodes, whose ids stay the same. ``--root``'s split is unchanged (the held-out
+evaluation stays on its val episodes), and the normalizers are fitted on every training episode.
+``run.json`` / ``policy.json`` list the extra roots under ``dataset.extra_roots``.
+
+Starting from a policy: ``--init POLICY_DIR`` (``model.init``: the ``policy/`` folder of a
+checkpoint of this recipe, or a shipped name) loads its history encoder and flow weights (strict;
+its codec fingerprint, ``HistoryEncoderConfig``, ``FlowConfig`` and action stride must be this
+run's) and uses its action, state and latent normalizers instead of fitting new ones. The EMA
+starts from those weights. ``run.json`` records ``"init": {"path", "flow_fingerprint"}``. On
+``--resume`` the weights come from the checkpoint, and ``model.init`` must be the run's.
+
 Model: ``HistoryEncoder`` (context h_t) + ``FlowTransformer`` trained end to end with
 ``FlowMatchingLoss`` (the paper's CFM objective); the codec stays frozen. AdamW β = (0.9, 0.999),
 ε = 1e-8, weight decay 0.1, linear warm-up then cosine decay to 1% of the peak at the run's end —
@@ -33,6 +47,7 @@ NCCL on CUDA); rank 0 logs, evaluates and writes checkpoints.
 
     MUJOCO_GL=egl python recipes/train_wam.py --root DATASET --codec CODEC_CKPT --out runs/wam \\
         [--config recipes/train_wam.json] [--set model.variant="action_only" ...] \\
+        [--extra-root DATASET ...] [--init POLICY_DIR] \\
         [--max-steps N] [--time-limit-min M] [--bf16 auto|true|false | --no-bf16] [--resume]
 """
 
@@ -65,6 +80,15 @@ class DataConfig:
     val_fraction: float = 0.1
     split_seed: int = 0
     cache_root: str | None = None        # feature caches (default $PACT_RL_CACHE or ~/.cache/pact_rl)
+    # more LeRobot datasets whose every episode is training data (e.g. DAgger rounds); same cameras,
+    # fps and action dim as root; the held-out episodes stay root's (its split)
+    extra_roots: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        if isinstance(self.extra_roots, (str, bytes)) or not isinstance(self.extra_roots, (list, tuple)) \
+                or not all(isinstance(r, str) and r for r in self.extra_roots):
+            raise ValueError(f"data.extra_roots: expected a list of dataset directories, got {self.extra_roots!r}")
+        self.extra_roots = list(self.extra_roots)
 
 
 @dataclass
@@ -88,6 +112,9 @@ class ModelConfig:
     # and the transfer_cube instructions are <= 76 bytes (the preset's 128 covers every task)
     history_overrides: dict = field(default_factory=lambda: {"max_instruction_tokens": 80})
     flow_overrides: dict = field(default_factory=dict)     # extra FlowConfig fields
+    # start from this policy's weights and normalizers: the policy/ folder of a train_wam checkpoint
+    # or a shipped name (pact_rl.pretrained); its model config and codec must be this run's
+    init: str | None = None
 
 
 @dataclass
@@ -177,8 +204,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=str(DEFAULT_CONFIG),
                    help="JSON config file (its keys replace the defaults listed below)")
     p.add_argument("--root", help="dataset directory (data.root)")
+    p.add_argument("--extra-root", action="append", default=[], metavar="DATASET",
+                   help="another dataset whose every episode is training data, appended to data.extra_roots "
+                        "(repeatable; e.g. a DAgger round's recordings)")
     p.add_argument("--codec", help="codec checkpoint (model.codec)")
     p.add_argument("--out", help="run directory (checkpoints, run.json, metrics)")
+    p.add_argument("--init", metavar="POLICY_DIR",
+                   help="start from this policy's weights and normalizers: the policy/ folder of a train_wam "
+                        "checkpoint or a shipped name (model.init)")
     training.add_budget_arguments(p)  # --max-steps, --time-limit-min, --bf16
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -194,7 +227,9 @@ def parse_config(argv=None, parser: argparse.ArgumentParser | None = None) -> tu
     d = config_to_dict(config_from_dict(training.load_config(a.config)))
     for item in a.set:
         training.apply_override(d, item)
-    for flag, (sec, name) in {"root": ("data", "root"), "codec": ("model", "codec"),
+    if a.extra_root and isinstance(d["data"]["extra_roots"], list):  # else DataConfig names the bad value
+        d["data"]["extra_roots"] = [*d["data"]["extra_roots"], *a.extra_root]
+    for flag, (sec, name) in {"root": ("data", "root"), "codec": ("model", "codec"), "init": ("model", "init"),
                               "max_steps": ("train", "max_steps"),
                               "time_limit_min": ("train", "time_limit_min"), "bf16": ("train", "bf16")}.items():
         if getattr(a, flag) is not None:
@@ -260,6 +295,148 @@ def make_models(cfg: TrainWAMConfig, codec, device: str):
                latent_dim=codec.config.latent_dim, context_dim=encoder.context_dim, **m.flow_overrides)
     fcfg = FlowConfig.tiny(**fkw) if m.preset == "tiny" else FlowConfig.paper(**fkw)
     return encoder.to(device), FlowTransformer(fcfg).to(device)
+
+
+def dataset_env(dataset) -> dict | None:
+    """The ``"env"`` record ``pact-rl collect`` writes in ``meta/pact_rl.json`` (None without)."""
+    meta = Path(dataset.root) / "meta" / "pact_rl.json"
+    return json.loads(meta.read_text()).get("env") if meta.is_file() else None
+
+
+def open_extra_datasets(cfg: TrainWAMConfig, dataset) -> list:
+    """The datasets of ``data.extra_roots``, opened and checked against ``dataset`` (``data.root``):
+    each has every camera of ``data.cameras`` (at the same image shape), the same fps, action dim
+    and state dim. A root that is ``data.root`` itself is refused (its held-out episodes would be
+    trained on); one that holds the same recording as another root (equal dataset fingerprints)
+    is warned about."""
+    import warnings
+
+    from pact_rl.data.cache import dataset_fingerprint
+    from pact_rl.data.lerobot import IMAGE_PREFIX, open_dataset
+
+    def shape(ds, key):
+        feature = ds.features.get(key)
+        return None if feature is None else list(feature["shape"])
+
+    cams = tuple(cfg.data.cameras)
+    seen = {dataset_fingerprint(dataset): "data.root"}
+    out = []
+    for i, root in enumerate(cfg.data.extra_roots):
+        where = f"data.extra_roots[{i}]"
+        if Path(root).resolve() == Path(dataset.root).resolve():
+            raise ValueError(f"{where}: {root} is data.root itself; its held-out episodes would be trained on")
+        ds = open_dataset(root)
+        missing = [c for c in cams if c not in ds.cameras]
+        if missing:
+            raise ValueError(f"{where}: data.cameras {list(cams)} must be cameras of {root}: expected cameras "
+                             f"including {list(cams)}, got {ds.cameras} (missing {missing})")
+        checks = [("fps", dataset.fps, ds.fps), ("action dim", shape(dataset, "action"), shape(ds, "action")),
+                  ("state dim", shape(dataset, "observation.state"), shape(ds, "observation.state"))]
+        checks += [(f"image shape of camera {c!r}", shape(dataset, IMAGE_PREFIX + c), shape(ds, IMAGE_PREFIX + c))
+                   for c in cams]
+        for what, want, got in checks:
+            if want != got:
+                raise ValueError(f"{where}: {what}: expected {want} (that of data.root {dataset.root}), "
+                                 f"got {got} ({root})")
+        fp = dataset_fingerprint(ds)
+        if fp in seen:
+            warnings.warn(f"{where}: {root} holds the same recording as {seen[fp]} (dataset fingerprint "
+                          f"{fp[:16]}): its episodes are trained on twice", stacklevel=2)
+        seen.setdefault(fp, where)
+        out.append(ds)
+    return out
+
+
+def init_record_path(init: str | None) -> str | None:
+    """``model.init`` as records keep it: an existing path made portable, a shipped name as it is."""
+    if init is None:
+        return None
+    return training.portable_path(init) if Path(init).exists() else init
+
+
+def policy_normalizers(policy_dir: Path, cams) -> dict:
+    """The normalizers a policy directory (written by ``save_policy``, or a shipped folder) holds:
+    ``{"action", "state" (the history encoder's; None without), "latents": {cam: ...}}``."""
+    from pact_rl.data.normalizers import Normalizer
+
+    policy_dir = Path(policy_dir)
+    state = policy_dir / "history" / "state_normalizer.json"
+    return {"action": Normalizer.load(policy_dir / "normalizers" / "action.json"),
+            "state": Normalizer.load(state) if state.is_file() else None,
+            "latents": {c: Normalizer.load(policy_dir / "normalizers" / f"latents.{c}.json") for c in cams}}
+
+
+# the HistoryEncoderConfig fields that locate pretrained files, not what the weights compute
+_LOCATION_FIELDS = ("codec_path", "qwen_path", "dinov3_path")
+
+
+def _config_difference(init: dict, run: dict, skip=()) -> list[str]:
+    init, run = json.loads(json.dumps(init)), json.loads(json.dumps(run))  # tuples as lists, as files hold them
+    keys = sorted((set(init) | set(run)) - set(skip))
+    return [f"{k}: init {init.get(k)!r}, this run {run.get(k)!r}" for k in keys if init.get(k) != run.get(k)]
+
+
+def load_init(cfg: TrainWAMConfig, encoder, flow, codec, device: str = "cpu") -> dict:
+    """Load ``model.init``'s history encoder and flow weights into ``encoder`` / ``flow`` (strict),
+    after checking that it was trained on ``codec``'s latents (``policy.json``'s codec fingerprint)
+    with this run's ``HistoryEncoderConfig``, ``FlowConfig`` and ``model.action_stride``. The init
+    is read with ``pact_rl.modules.actor.load_policy`` (a train_wam policy directory or a shipped
+    name). Returns ``{"path", "flow_fingerprint", "normalizers"}`` (:func:`policy_normalizers`:
+    what the run uses instead of fitting its own)."""
+    from pact_rl import pretrained
+    from pact_rl.modules.actor import load_policy
+    from pact_rl.modules.codec import codec_fingerprint
+    from pact_rl.modules.flow import flow_fingerprint
+
+    init = cfg.model.init
+    try:
+        root = pretrained.resolve(init)
+    except pretrained.CheckpointNotFound as e:
+        raise pretrained.CheckpointNotFound(f"model.init: {e}") from None
+    meta_file = root / "policy.json"
+    if not meta_file.is_file():
+        hint = f" (did you mean {root / 'policy'}?)" if (root / "policy" / "policy.json").is_file() else ""
+        raise FileNotFoundError(f"model.init: {meta_file} not found; expected a policy directory (the policy/ "
+                                f"folder of a train_wam checkpoint) or a shipped name{hint}")
+    meta = json.loads(meta_file.read_text())
+    fp = codec_fingerprint(codec)
+    if meta.get("codec_fingerprint") != fp:
+        raise ValueError(f"model.init: the policy at {init} was trained on latents of codec "
+                         f"{meta.get('codec_fingerprint')}, model.codec {cfg.model.codec} has fingerprint {fp}; "
+                         "fine-tune it with the codec it was trained on")
+    if meta.get("action_stride", 1) != action_stride(cfg):
+        raise ValueError(f"model.init: the policy at {init} has action_stride {meta.get('action_stride', 1)}, "
+                         f"this run's model.action_stride is {action_stride(cfg)}")
+    policy = load_policy(root, map_location=device)
+    init_encoder, init_flow = policy.history_encoder, policy.sampler.flow
+    for what, a, b, skip in (("history encoder config (HistoryEncoderConfig)", init_encoder.config.to_dict(),
+                              encoder.config.to_dict(), _LOCATION_FIELDS),
+                             ("flow config (FlowConfig)", init_flow.config.to_dict(), flow.config.to_dict(), ())):
+        diff = _config_difference(a, b, skip)
+        if diff:
+            raise ValueError(f"model.init: the policy at {init} has another {what} than this run's: "
+                             + "; ".join(diff) + " (set the model.* fields it was trained with: the train_config "
+                             "in its policy.json)")
+    encoder.load_state_dict(init_encoder.state_dict(), strict=True)
+    flow.load_state_dict(init_flow.state_dict(), strict=True)
+    if codec_fingerprint(codec) != fp:  # the encoder's frozen patch features share the run's codec
+        raise ValueError(f"model.init: the history encoder of {init} holds another codec than its policy.json "
+                         f"records ({fp})")
+    info = {"path": init_record_path(init), "flow_fingerprint": meta.get("flow_fingerprint") or flow_fingerprint(init_flow),
+            "normalizers": policy_normalizers(root, tuple(cfg.data.cameras))}
+    del policy, init_encoder, init_flow
+    return info
+
+
+def check_resumed_init(cfg: TrainWAMConfig, ckpt: Path) -> dict | None:
+    """On ``--resume``: ``model.init`` must be the one the run started with (the checkpoint's
+    ``train_config``); returns the checkpoint's ``"init"`` record (None for a run without)."""
+    meta = json.loads((ckpt / "policy" / "policy.json").read_text())
+    started = meta.get("train_config", {}).get("model", {}).get("init")
+    if started != init_record_path(cfg.model.init):
+        raise ValueError(f"model.init: the run {ckpt.parent.parent} was started with model.init {started!r}; "
+                         f"resume it with the same (got {init_record_path(cfg.model.init)!r})")
+    return meta.get("init")
 
 
 class WAM(torch.nn.Module):
@@ -344,10 +521,11 @@ def evaluate_all(encoder, flow, codec, val_sampler, train_sampler, frames_source
     return res
 
 
-def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict, precision=None) -> dict:
+def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict, precision=None, init: dict | None = None) -> dict:
     """What reproduces a run: the command, the resolved config, the dataset and codec fingerprints,
     the bf16 choice (``precision``: a ``pact_rl.precision.Bf16Choice``; what was requested and
-    why), the git commit (and whether the tree had uncommitted changes) and the machine; no absolute
+    why), the ``model.init`` it started from (``init``: ``{"path", "flow_fingerprint"}``, None without),
+    the git commit (and whether the tree had uncommitted changes) and the machine; no absolute
     local path (``pact_rl.training.portable_path``). ``elapsed_s`` / ``steps`` are filled in as
     the invocation goes (:func:`update_run_record`)."""
     import subprocess
@@ -362,7 +540,7 @@ def run_record(cfg: "TrainWAMConfig", argv, dataset_info: dict, precision=None) 
 
     config = recorded_config(cfg)
     command = training.portable_command([sys.executable, *(sys.argv if argv is None else [__file__, *argv])])
-    return {"command": command, "config": config, "dataset": dataset_info,
+    return {"command": command, "config": config, "dataset": dataset_info, "init": init,
             "precision": None if precision is None else precision.as_dict(), "commit": git("rev-parse", "HEAD") or None,
             "dirty": bool(git("status", "--porcelain", "--untracked-files=no")), **training.machine_record(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "elapsed_s": 0.0, "steps": 0, "finished": False}
@@ -375,6 +553,8 @@ def recorded_config(cfg: "TrainWAMConfig") -> dict:
     for sec, name in (("data", "root"), ("data", "cache_root"), ("model", "codec"), ("model", "qwen_path"),
                       ("model", "dinov3_path")):
         config[sec][name] = training.portable_path(config[sec][name])
+    config["data"]["extra_roots"] = [training.portable_path(r) for r in config["data"]["extra_roots"]]
+    config["model"]["init"] = init_record_path(config["model"]["init"])
     return config
 
 
@@ -441,9 +621,10 @@ def policy_modules(encoder, flow, ema):
 
 
 def save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch, batch_pos,
-                    dataset_info: dict, ema=None) -> Path:
+                    dataset_info: dict, ema=None, init: dict | None = None) -> Path:
     """``policy/`` holds the weights a user runs (the EMA's, when on); ``train_state.pt`` the raw
-    weights, the EMA state, optimizer, schedule, RNGs and data position (what ``--resume`` needs)."""
+    weights, the EMA state, optimizer, schedule, RNGs and data position (what ``--resume`` needs).
+    ``init``: the ``model.init`` record (``policy.json``'s ``"init"``; None without)."""
     from pact_rl.modules.actor import save_policy
 
     p_encoder, p_flow = policy_modules(encoder, flow, ema)
@@ -453,7 +634,7 @@ def save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, s
                     action_normalizer=action_norm, latent_normalizers=latent_norms,
                     action_stride=action_stride(cfg),
                     extra={"dataset": dataset_info, "step": step, "train_config": recorded_config(cfg),
-                           "weights": "ema" if ema is not None else "raw"})
+                           "weights": "ema" if ema is not None else "raw", "init": init})
         torch.save({"step": step, "epoch": epoch, "batch_pos": batch_pos, "optimizer": opt.state_dict(),
                     "model": {"history": encoder.state_dict(), "flow": flow.state_dict()},
                     "ema": None if ema is None else ema.state_dict(),
@@ -494,14 +675,15 @@ def _distributed() -> tuple[int, int]:
 
 def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     """Train; returns {"step", "train": last logged terms, "eval": last evaluation, "checkpoint",
-    "windows_per_s", "codec_fingerprint", "precision" (the bf16 choice, as run.json records it)}."""
+    "windows_per_s", "codec_fingerprint", "precision" (the bf16 choice, as run.json records it),
+    "train_windows" (data.root's train split's plus every extra root's)}."""
     from tqdm import tqdm
 
     from pact_rl.data.cache import FeatureCache, dataset_fingerprint
     from pact_rl.data.lerobot import open_dataset
     from pact_rl.data.normalizers import Normalizer
     from pact_rl.data.split import split_episodes
-    from pact_rl.data.windows import DecodedFrameSource, WindowSampler, WindowSpec
+    from pact_rl.data.windows import ConcatFrameSource, DecodedFrameSource, WindowSampler, WindowSpec
     from pact_rl.modules.codec import codec_fingerprint, load_codec, open_latent_cache
     from pact_rl.modules.flow import FlowMatchingLoss
     from pact_rl.modules.history_config import parse_allocation
@@ -525,45 +707,74 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     missing = [c for c in cams if c not in ds.cameras]
     if missing:
         raise ValueError(f"data.cameras: {missing} are not cameras of {cfg.data.root} (it has {ds.cameras})")
+    extra_ds = open_extra_datasets(cfg, ds)  # every episode of these is training data
     split = split_episodes(ds.root, val_fraction=cfg.data.val_fraction, seed=cfg.data.split_seed)
     codec = load_codec(cfg.model.codec, map_location=device)
     codec.requires_grad_(False).eval()
     fp = codec_fingerprint(codec)
     encoder, flow = make_models(cfg, codec, device)
-    def open_caches():
+    resume_ckpt = training.latest_checkpoint(out) if resume else None
+    if resume and resume_ckpt is None:
+        raise FileNotFoundError(f"--resume: no checkpoint under {training.checkpoint_dir(out)}")
+    if not resume and training.latest_checkpoint(out) is not None:
+        raise FileExistsError(f"{training.checkpoint_dir(out)} holds checkpoints of an earlier run; pass "
+                              "--resume to continue it, or another --out")
+    # model.init: its weights now (the EMA below starts from them) and its normalizers; a resumed run
+    # has the weights in its checkpoint and the init's normalizers in the checkpoint's policy/
+    init_info, init_norms = None, None
+    if resume_ckpt is not None:
+        init_info = check_resumed_init(cfg, resume_ckpt)
+        if cfg.model.init is not None:
+            init_norms = policy_normalizers(resume_ckpt / "policy", cams)
+    elif cfg.model.init is not None:
+        init_info = load_init(cfg, encoder, flow, codec, device)
+        init_norms = init_info.pop("normalizers")
+
+    def open_caches(dataset):
         feats = FeatureCache.open_or_build(
-            ds, encoder.features, config=encoder.features.cache_config(), name="codec-grid",
+            dataset, encoder.features, config=encoder.features.cache_config(), name="codec-grid",
             cache_root=cfg.data.cache_root, cameras=cams, device=device, dtype=torch.bfloat16,
             progress=rank == 0)
-        lats = open_latent_cache(ds, codec, cameras=cams, cache_root=cfg.data.cache_root, progress=rank == 0)
+        lats = open_latent_cache(dataset, codec, cameras=cams, cache_root=cfg.data.cache_root, progress=rank == 0)
         return feats, lats
 
     if rank == 0:  # rank 0 builds the caches once; the other ranks open them after the barrier
-        feature_cache, latent_cache = open_caches()
+        caches = [open_caches(d) for d in (ds, *extra_ds)]
     if world > 1:
         dist.barrier()
         if rank != 0:
-            feature_cache, latent_cache = open_caches()
+            caches = [open_caches(d) for d in (ds, *extra_ds)]
     a, b, c = parse_allocation(cfg.model.allocation)
     spec = WindowSpec(history=a + b + c, stride=stride, horizon=flow.config.horizon)
-    source = LatentWindowSource(feature_cache, latent_cache, ds)
+    sources = [LatentWindowSource(f, lat, d) for (f, lat), d in zip(caches, (ds, *extra_ds))]
+    # one source: data.root's episodes keep their ids, each extra root's follow (ConcatFrameSource)
+    source = ConcatFrameSource(sources) if extra_ds else sources[0]
+    extra_episodes = [e for i in range(1, len(sources)) for e in source.global_episodes(i)]
+    train_episodes = [*split.train, *extra_episodes]
     train_sampler = WindowSampler(source, spec, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
-                                  episodes=split.train, drop_last=True)
+                                  episodes=train_episodes, drop_last=True)
     val_sampler = WindowSampler(source, spec, batch_size=cfg.eval.batch_size, shuffle=False,
                                 episodes=split.val) if split.val else None
-    action_norm = Normalizer(eps=cfg.model.action_eps).fit_from_source(source, "action", split.train)
-    if encoder.config.state_dim:
-        encoder.state_normalizer = Normalizer(eps=cfg.model.state_eps).fit_from_source(
-            source, ("observation", "state"), split.train)
-    latent_norms = {c: Normalizer().fit_from_source(source, ("observation", "latents", c), split.train) for c in cams}
+    if init_norms is not None:  # the inputs and targets the init's weights were trained on
+        action_norm, latent_norms = init_norms["action"], init_norms["latents"]
+        if encoder.config.state_dim:
+            encoder.state_normalizer = init_norms["state"]
+    else:
+        action_norm = Normalizer(eps=cfg.model.action_eps).fit_from_source(source, "action", train_episodes)
+        if encoder.config.state_dim:
+            encoder.state_normalizer = Normalizer(eps=cfg.model.state_eps).fit_from_source(
+                source, ("observation", "state"), train_episodes)
+        latent_norms = {c: Normalizer().fit_from_source(source, ("observation", "latents", c), train_episodes)
+                        for c in cams}
     frames_source = DecodedFrameSource(ds, split.val) if split.val else None
     dataset_info = {"root": training.portable_path(ds.root), "episodes": ds.num_episodes,
                     "train_episodes": len(split.train), "val_episodes": len(split.val),
                     "codec_fingerprint": fp, "fingerprint": dataset_fingerprint(ds), "train_episode_indices": [int(e) for e in split.train],
                     "val_episode_indices": [int(e) for e in split.val]}
-    sim_meta = Path(ds.root) / "meta" / "pact_rl.json"  # pact-rl collect's env record: the task the policy learns
-    if sim_meta.is_file():
-        dataset_info["env"] = json.loads(sim_meta.read_text()).get("env")
+    if (Path(ds.root) / "meta" / "pact_rl.json").is_file():  # pact-rl collect's env record: the task the policy learns
+        dataset_info["env"] = dataset_env(ds)
+    dataset_info["extra_roots"] = [{"root": training.portable_path(d.root), "episodes": d.num_episodes,
+                                    "fingerprint": dataset_fingerprint(d), "env": dataset_env(d)} for d in extra_ds]
 
     loss_module = FlowMatchingLoss(flow, cameras=cams if flow.config.variant != "action_only" else None,
                                    lambda_action=cfg.loss.lambda_action, lambda_visual=cfg.loss.lambda_visual,
@@ -575,15 +786,9 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     ema = training.make_ema(pair, cfg.ema)  # the weights checkpoints save as the policy
     step, epoch, batch_pos = 0, 0, 0
     if resume:
-        ckpt = training.latest_checkpoint(out)
-        if ckpt is None:
-            raise FileNotFoundError(f"--resume: no checkpoint under {training.checkpoint_dir(out)}")
-        step, epoch, batch_pos = load_checkpoint(ckpt, encoder, flow, opt, sched, ema)
+        step, epoch, batch_pos = load_checkpoint(resume_ckpt, encoder, flow, opt, sched, ema)
         if rank == 0:
-            print(f"resumed from {ckpt} at step {step}")
-    elif training.latest_checkpoint(out) is not None:
-        raise FileExistsError(f"{training.checkpoint_dir(out)} holds checkpoints of an earlier run; pass "
-                              "--resume to continue it, or another --out")
+            print(f"resumed from {resume_ckpt} at step {step}")
     # static_graph: the loss module reaches the flow weights through TorchRL's functional parameter
     # container as well as the module, which plain DDP counts twice ("mark a variable ready only once")
     model = torch.nn.parallel.DistributedDataParallel(wam, static_graph=True) if world > 1 else wam
@@ -594,15 +799,20 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
         (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
         record_file = out / "run.json"  # one entry per invocation (the first run, then every --resume)
         runs = json.loads(record_file.read_text())["runs"] if resume and record_file.exists() else []
-        runs.append({**run_record(cfg, argv, dataset_info, precision), "resumed_from_step": step if resume else None})
+        runs.append({**run_record(cfg, argv, dataset_info, precision, init_info),
+                     "resumed_from_step": step if resume else None})
         record_file.write_text(json.dumps({"runs": runs}, indent=2) + "\n")
         logger = make_logger(cfg)
         n_params = sum(p.numel() for p in params)
         print(f"precision: {precision.reason}")
-        print(f"dataset {ds.root}: {len(train_sampler.index)} train windows ({len(split.train)} episodes), "
+        extra = "".join(f" + {d.num_episodes} of {d.root}" for d in extra_ds)
+        print(f"dataset {ds.root}: {len(train_sampler.index)} train windows ({len(split.train)} episodes{extra}), "
               f"{len(val_sampler.index) if val_sampler else 0} held-out; cameras {list(cams)}; history "
               f"{cfg.model.allocation} (N={spec.history}, action_stride {spec.stride}); variant {flow.config.variant}; "
               f"{n_params / 1e6:.2f} M trainable params; codec {fp}; {world} rank(s)")
+        if init_info is not None:
+            print(f"init: {init_info['path']} (flow {init_info['flow_fingerprint']}): its weights"
+                  f"{' (in the checkpoint)' if resume else ''} and normalizers")
     metrics_log = out / "metrics.jsonl"
     t0 = time.perf_counter()
     sched.start()  # the time budget (train.time_limit_min) counts the training loop, summed over resumes
@@ -649,7 +859,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
             if rank == 0 and due and not stop:
                 t_ckpt = time.perf_counter()
                 ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched,
-                                       step, epoch, batch_pos + 1, dataset_info, ema)
+                                       step, epoch, batch_pos + 1, dataset_info, ema, init_info)
                 update_run_record(out, elapsed_s=time.perf_counter() - t0, step=step)
             if rank == 0 and (val_sampler or cfg.eval.train_windows) and cfg.eval.every \
                     and step % cfg.eval.every == 0 and not stop:
@@ -669,10 +879,10 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     elapsed = time.perf_counter() - t0
     result = {"step": step, "train": terms, "eval": {}, "checkpoint": None,
               "windows_per_s": seen / max(1e-9, elapsed), "codec_fingerprint": fp, "elapsed_s": elapsed,
-              "precision": precision.as_dict()}
+              "precision": precision.as_dict(), "train_windows": len(train_sampler.index)}
     if rank == 0:
         ckpt = save_checkpoint(cfg, encoder, flow, codec, action_norm, latent_norms, opt, sched, step, epoch,
-                               batch_pos + 1, dataset_info, ema)
+                               batch_pos + 1, dataset_info, ema, init_info)
         update_run_record(out, elapsed_s=elapsed, step=step, finished=True)
         if val_sampler or cfg.eval.train_windows:
             evals = evaluate_all(*policy_modules(encoder, flow, ema), codec, val_sampler, train_sampler,

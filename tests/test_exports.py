@@ -83,7 +83,8 @@ def test_data_exports(tmp_path):
     with pytest.raises(AttributeError):
         data.no_such_name
     # issue 3's other building blocks, where they live
-    for module, names in (("windows", ("WindowSpec", "WindowSampler", "DecodedFrameSource", "window_index")),
+    for module, names in (("windows", ("WindowSpec", "WindowSampler", "DecodedFrameSource", "ConcatFrameSource",
+                                       "window_index")),
                           ("cache", ("FeatureCache", "CachedFrameSource")), ("split", ("split_episodes",)),
                           ("normalizers", ("Normalizer", "NormalizerConfig"))):
         _names(importlib.import_module(f"pact_rl.data.{module}"), names)

@@ -420,3 +420,178 @@ def test_trained_policy_evaluates_closed_loop(train_wam, setup, tmp_path):
         evaluate(task="transfer_cube", protocol="full", proposer="policy",
                  proposer_options={"checkpoint": str(Path(res["checkpoint"]) / "policy")},
                  episodes=1, image_size=48, progress=False)
+
+
+# --------------------------------------------------------------------------- DAgger rounds: extra roots, --init
+def test_extra_root_and_init_flags(train_wam):
+    """--extra-root appends to data.extra_roots (after --set's list), --init sets model.init; a
+    data.extra_roots that is not a list of paths names the field."""
+    base = ["--root", "r", "--codec", "c"]
+    cfg = train_wam.parse_config(base)[0]
+    assert cfg.data.extra_roots == [] and cfg.model.init is None
+    cfg = train_wam.parse_config(base + ["--set", 'data.extra_roots=["a"]', "--extra-root", "b", "--extra-root", "c",
+                                         "--init", "runs/wam/policy"])[0]
+    assert cfg.data.extra_roots == ["a", "b", "c"] and cfg.model.init == "runs/wam/policy"
+    assert train_wam.parse_config(base + ["--set", "model.init=tiny-transfer-cube"])[0].model.init == "tiny-transfer-cube"
+    with pytest.raises(ValueError, match="data.extra_roots: expected a list of dataset directories, got 'a'"):
+        train_wam.parse_config(base + ["--set", "data.extra_roots=a", "--extra-root", "b"])
+
+
+def _copy_dataset(setup, dest: Path, edit=None) -> Path:
+    """A copy of the test dataset (the same recording: its caches are shared), ``edit(info)``
+    applied to its meta/info.json."""
+    import shutil
+
+    shutil.copytree(setup / "ds", dest)
+    if edit is not None:
+        info_file = dest / "meta" / "info.json"
+        info = json.loads(info_file.read_text())
+        edit(info)
+        info_file.write_text(json.dumps(info, indent=2))
+    return dest
+
+
+def _episode_actions(root, episodes) -> torch.Tensor:
+    from pact_rl.data.lerobot import open_dataset
+
+    ds = open_dataset(root)
+    return torch.cat([ds.episode(int(e), decode_video=False).get("action") for e in episodes]).double()
+
+
+def test_extra_root_episodes_are_training_data(train_wam, setup, tmp_path):
+    """Every episode of an extra root trains (train windows = data.root's train split's + all of the
+    extra root's frames), data.root's split and held-out episodes are unchanged, the normalizers are
+    fitted on both, and run.json / policy.json record the extra root."""
+    from pact_rl.data.cache import dataset_fingerprint
+    from pact_rl.data.lerobot import open_dataset
+    from pact_rl.data.normalizers import Normalizer
+    from pact_rl.training import portable_path
+
+    extra = _copy_dataset(setup, tmp_path / "extra")
+    out = tmp_path / "run"
+    with pytest.warns(UserWarning, match=r"data.extra_roots\[0\]: .* holds the same recording as data.root"):
+        res = train_wam.cli(_args(setup, out, "--max-steps", "2", "--extra-root", str(extra)))
+    assert res["step"] == 2
+    main_ds, extra_ds = open_dataset(setup / "ds"), open_dataset(extra)
+    record = json.loads((out / "run.json").read_text())["runs"][0]
+    dataset = record["dataset"]
+    train = dataset["train_episode_indices"]
+    assert res["train_windows"] == sum(main_ds.episodes[e]["length"] for e in train) + extra_ds.num_frames
+    assert dataset["extra_roots"] == [{"root": portable_path(extra), "episodes": extra_ds.num_episodes,
+                                       "fingerprint": dataset_fingerprint(extra_ds),
+                                       "env": json.loads((extra / "meta" / "pact_rl.json").read_text())["env"]}]
+    assert record["config"]["data"]["extra_roots"] == [portable_path(extra)] and record["init"] is None
+    assert dataset["val_episode_indices"] and dataset["train_episodes"] == len(train)
+    assert not _absolute_paths(record), _absolute_paths(record)
+    policy = Path(res["checkpoint"]) / "policy"
+    assert json.loads((policy / "policy.json").read_text())["dataset"]["extra_roots"] == dataset["extra_roots"]
+    actions = torch.cat([_episode_actions(setup / "ds", train), _episode_actions(extra, range(extra_ds.num_episodes))])
+    mean = Normalizer.load(policy / "normalizers" / "action.json").stats["mean"]
+    assert torch.allclose(mean.double(), actions.mean(0), atol=1e-6)
+
+
+def test_extra_root_must_match_the_dataset(train_wam, setup, tmp_path, monkeypatch):
+    """An extra root with other cameras, fps or action dim (or data.root itself) fails before any
+    training, naming data.extra_roots[i], the field, what was expected and what it holds."""
+    def run(*extra):
+        return train_wam.cli(_args(setup, tmp_path / "run", "--max-steps", "1", *extra))
+
+    fps = _copy_dataset(setup, tmp_path / "fps", lambda info: info.update(fps=25))
+    with pytest.raises(ValueError, match=r"data.extra_roots\[1\]: fps: expected 50 .*got 25"):
+        run("--extra-root", str(_copy_dataset(setup, tmp_path / "same")), "--extra-root", str(fps))
+
+    def more_joints(info):
+        info["features"]["action"]["shape"] = [16]
+
+    with pytest.raises(ValueError, match=r"data.extra_roots\[0\]: action dim: expected \[14\] .*got \[16\]"):
+        run("--extra-root", str(_copy_dataset(setup, tmp_path / "act", more_joints)))
+
+    from pact_rl.data import lerobot
+
+    def other_camera(root):  # the dataset with its camera renamed (in memory: the files name it too)
+        ds = real_open(root)
+        if Path(root).name == "cam":
+            ds.info["features"]["observation.images.left"] = ds.info["features"].pop("observation.images.top")
+        return ds
+
+    real_open = lerobot.open_dataset
+    monkeypatch.setattr(lerobot, "open_dataset", other_camera)
+    with pytest.raises(ValueError, match=r"data.extra_roots\[0\]: data.cameras \['top'\] must be cameras of .*"
+                                         r"got \['left'\]"):
+        run("--extra-root", str(_copy_dataset(setup, tmp_path / "cam")))
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match=r"data.extra_roots\[0\]: .* is data.root itself"):
+        run("--extra-root", str(setup / "ds"))
+    assert not (tmp_path / "run").exists()
+
+
+def test_init_starts_from_the_policy(train_wam, setup, trained, tmp_path):
+    """--init loads the policy's history encoder and flow weights and uses its normalizers. At lr 0
+    the step leaves the weights where the load put them, so the checkpoint holds the init's exactly;
+    the normalizers are the init's although this run's data (an extra root) and eps would fit others.
+    run.json records the init; --resume keeps it and refuses another model.init."""
+    from pact_rl.modules.flow import load_flow
+    from pact_rl.modules.history import load_history_encoder
+    from pact_rl.training import portable_path
+
+    extra = _copy_dataset(setup, tmp_path / "extra")
+    out = tmp_path / "run"
+    args = _args(setup, out, "--init", str(trained), "--extra-root", str(extra), "--set", "optim.lr=0",
+                 "--set", "model.action_eps=0.5", "--set", "model.state_eps=0.5")
+    with pytest.warns(UserWarning, match="same recording"):
+        res = train_wam.cli([*args, "--max-steps", "1"])
+    policy = Path(res["checkpoint"]) / "policy"
+    _assert_identical(load_history_encoder(trained / "history").state_dict(),
+                      load_history_encoder(policy / "history").state_dict(), "history")
+    _assert_identical(load_flow(trained / "flow").state_dict(), load_flow(policy / "flow").state_dict(), "flow")
+
+    def normalizers(p):
+        return {f: json.loads((p / f).read_text()) for f in ("normalizers/action.json", "normalizers/latents.top.json",
+                                                               "history/state_normalizer.json")}
+
+    assert normalizers(policy) == normalizers(trained)
+    init_meta = json.loads((trained / "policy.json").read_text())
+    want = {"path": portable_path(trained), "flow_fingerprint": init_meta["flow_fingerprint"]}
+    runs = json.loads((out / "run.json").read_text())["runs"]
+    assert runs[0]["init"] == want and runs[0]["config"]["model"]["init"] == portable_path(trained)
+    assert json.loads((policy / "policy.json").read_text())["init"] == want
+    assert json.loads((policy / "policy.json").read_text())["flow_fingerprint"] == init_meta["flow_fingerprint"]
+
+    with pytest.warns(UserWarning, match="same recording"):
+        res = train_wam.cli([*args, "--max-steps", "2", "--resume"])
+    assert res["step"] == 2 and normalizers(Path(res["checkpoint"]) / "policy") == normalizers(trained)
+    assert json.loads((out / "run.json").read_text())["runs"][1]["init"] == want
+    no_init = [a for a in args if a not in ("--init", str(trained))]
+    with pytest.raises(ValueError, match=r"model.init: the run .* was started with model.init .*; resume it with the "
+                                         r"same \(got None\)"), pytest.warns(UserWarning):
+        train_wam.cli([*no_init, "--max-steps", "3", "--resume"])
+
+
+def test_init_must_match_the_codec_and_model(train_wam, setup, trained, tmp_path):
+    """An init trained on another codec, or with another model config or action stride, fails
+    before any cache is built or step trained, naming model.init and what differs."""
+    from pact_rl.modules.codec import codec_fingerprint, load_codec, save_codec
+
+    def run(*extra):
+        return train_wam.cli(_args(setup, tmp_path / "run", "--max-steps", "1", "--init", str(trained), *extra))
+
+    codec = load_codec(setup / "codec")
+    with torch.no_grad():
+        next(codec.parameters()).add_(1e-3)
+    save_codec(tmp_path / "other_codec", codec)
+    with pytest.raises(ValueError, match=rf"model.init: the policy at .* was trained on latents of codec "
+                                         rf"{codec_fingerprint(load_codec(setup / 'codec'))}, model.codec .* has "
+                                         rf"fingerprint {codec_fingerprint(codec)}"):
+        run("--codec", str(tmp_path / "other_codec"))
+    with pytest.raises(ValueError, match=r"model.init: .*another flow config \(FlowConfig\).*width: init 32, this run 64"):
+        run("--set", 'model.flow_overrides={"width": 64, "depth": 1, "heads": 2, "time_dim": 32}')
+    with pytest.raises(ValueError, match=r"model.init: .*another history encoder config \(HistoryEncoderConfig\).*"
+                                         r"max_instruction_tokens: init 96, this run 80"):
+        run("--set", "model.history_overrides.max_instruction_tokens=80")
+    with pytest.raises(ValueError, match=r"model.init: .* has action_stride 4, this run's model.action_stride is 2"):
+        run("--set", "model.action_stride=2")
+    with pytest.raises(FileNotFoundError, match=r"model.init: .*policy.json not found.*did you mean"):
+        run("--init", str(trained.parent))
+    with pytest.raises(FileNotFoundError, match="model.init"):
+        run("--init", "no-such-policy")
+    assert not (tmp_path / "run").exists()

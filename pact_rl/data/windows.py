@@ -19,8 +19,9 @@ silently.
 
 Data comes from a ``FrameSource`` (per-frame entries of one episode at given frames).
 ``DecodedFrameSource`` decodes a LeRobot dataset's videos; a memory-mapped feature cache
-implements the same protocol elsewhere. ``WindowSampler`` turns a source into shuffled,
-seeded batches of windows.
+implements the same protocol elsewhere; ``ConcatFrameSource`` serves several sources (e.g.
+several datasets) as one, under global episode ids. ``WindowSampler`` turns a source into
+shuffled, seeded batches of windows.
 """
 
 from __future__ import annotations
@@ -202,6 +203,78 @@ class DecodedFrameSource:
         """Entries of ``episode`` at ``frames`` (int64 [n]): a TensorDict [n]."""
         frames = check_frames(self.lengths, episode, frames)
         return self._episode(episode)[torch.from_numpy(frames)]
+
+
+class ConcatFrameSource:
+    """A ``FrameSource`` serving several sources as one, under global episode ids.
+
+    Source ``i``'s local episode ``e`` is global episode ``offsets[i] + e``, where ``offsets[i]``
+    is the sum over the earlier sources of (their largest local episode id + 1); a source serving
+    no episode adds nothing. The first source's ids are therefore unchanged, and every global id
+    maps back to one (source, local episode).
+
+    Args:
+        sources: the ``FrameSource`` s, in order (at least one); their local episode ids must be
+            ints ``>= 0``.
+
+    Attributes:
+        lengths: ``{global episode: number of frames}`` of every episode of every source.
+        offsets: the global id of each source's local episode 0.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> class Toy:  # a FrameSource of ``n`` episodes of 5 frames
+        ...     def __init__(self, n, value):
+        ...         self.lengths, self.value = {e: 5 for e in range(n)}, value
+        ...     def gather(self, episode, frames):
+        ...         return TensorDict({"action": torch.full((len(frames), 1), float(self.value))}, [len(frames)])
+        >>> src = ConcatFrameSource([Toy(10, 0), Toy(5, 1)])   # 10 + 5 episodes
+        >>> src.offsets, len(src.lengths), src.locate(12)       # global 12 = the second's episode 2
+        ([0, 10], 15, (1, 2))
+        >>> src.gather(12, np.arange(2)).get("action").flatten().tolist()
+        [1.0, 1.0]
+    """
+
+    def __init__(self, sources: Sequence[FrameSource]):
+        sources = list(sources)
+        if not sources:
+            raise ValueError("ConcatFrameSource needs at least one source")
+        for i, s in enumerate(sources):
+            if not isinstance(s, FrameSource):
+                raise TypeError(f"sources[{i}]: expected a FrameSource (a 'lengths' dict and a 'gather' "
+                                f"method), got {type(s).__name__}")
+        self.sources = sources
+        self.offsets: list[int] = []
+        self.lengths: dict[int, int] = {}
+        self._where: dict[int, tuple[int, int]] = {}
+        offset = 0
+        for i, s in enumerate(sources):
+            bad = [e for e in s.lengths if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 0]
+            if bad:
+                raise ValueError(f"sources[{i}]: episode ids must be ints >= 0, got {bad}")
+            self.offsets.append(offset)
+            for e, n in sorted(s.lengths.items()):
+                self.lengths[offset + int(e)] = int(n)
+                self._where[offset + int(e)] = (i, int(e))
+            offset += max(int(e) for e in s.lengths) + 1 if s.lengths else 0
+
+    def global_episodes(self, source: int, episodes: Sequence[int] | None = None) -> list[int]:
+        """The global ids of ``episodes`` (local ids; default: every one it serves) of ``sources[source]``."""
+        local = sorted(self.sources[source].lengths) if episodes is None else episodes
+        return [self.offsets[source] + int(e) for e in local]
+
+    def locate(self, episode: int) -> tuple[int, int]:
+        """``(source index, local episode)`` of global ``episode``; ``KeyError`` if none serves it."""
+        try:
+            return self._where[int(episode)]
+        except KeyError:
+            raise KeyError(f"episode {episode} is not served by this source (episodes "
+                           f"{sorted(self.lengths)})") from None
+
+    def gather(self, episode: int, frames: np.ndarray) -> TensorDictBase:
+        """Entries of global ``episode`` at ``frames``: its source's ``gather`` of the local episode."""
+        i, local = self.locate(episode)
+        return self.sources[i].gather(local, frames)
 
 
 # --------------------------------------------------------------------------------- sampler

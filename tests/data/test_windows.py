@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from pact_rl.data.lerobot import LeRobotWriter, open_dataset
-from pact_rl.data.windows import (DecodedFrameSource, FrameSource, WindowSampler, WindowSpec,
-                                  window_index)
+from pact_rl.data.windows import (ConcatFrameSource, DecodedFrameSource, FrameSource, WindowSampler,
+                                  WindowSpec, window_index)
 
 CAM = "top"
 
@@ -228,3 +228,35 @@ def test_sampler_errors(plain_ds):
     with pytest.warns(UserWarning, match="1 of 1 episodes have no frames"), \
             pytest.raises(ValueError, match=r"no window in episodes \[0\]: they have no frames"):
         WindowSampler(Empty(), WindowSpec(horizon=12), batch_size=2)
+
+
+def test_concat_source_maps_global_episode_ids(plain_ds):
+    """Global id = offset of its source + local id, offsets = running sum of (largest local id + 1):
+    the first source keeps its ids, gathers go to the right source's local episode, windows carry
+    the global ids, and an id no source serves is a KeyError."""
+    a = DecodedFrameSource(plain_ds, decode_video=False)                    # episodes 0..3
+    b = DecodedFrameSource(plain_ds, episodes=[1, 3], decode_video=False)   # largest id 3: takes 4 ids
+    c = DecodedFrameSource(plain_ds, episodes=[0], decode_video=False)
+    src = ConcatFrameSource([a, b, c])
+    assert isinstance(src, FrameSource)
+    assert src.offsets == [0, 4, 8]
+    assert src.lengths == {0: 12, 1: 25, 2: 9, 3: 16, 5: 25, 7: 16, 8: 12}
+    assert src.global_episodes(1) == [5, 7] and src.global_episodes(0, [2]) == [2]
+    assert [src.locate(e) for e in (3, 5, 7, 8)] == [(0, 3), (1, 1), (1, 3), (2, 0)]
+    for glob, local in ((2, 2), (5, 1), (7, 3), (8, 0)):
+        td = src.gather(glob, np.array([4, 0]))
+        assert td["observation", "state"][:, :2].tolist() == [[local, 4], [local, 0]], glob
+    for missing in (4, 6, 9, -1):
+        with pytest.raises(KeyError, match=f"episode {missing} is not served"):
+            src.gather(missing, np.array([0]))
+    with pytest.raises(IndexError):  # the local source still checks the frames
+        src.gather(7, np.array([16]))
+    sampler = WindowSampler(src, WindowSpec(history=2, horizon=4), batch_size=8, episodes=[2, 7])
+    assert len(sampler.index) == 9 + 16
+    batch = sampler.make_batch(np.array([[7, 3], [2, 1]]))
+    assert batch["episode"].tolist() == [7, 2]
+    assert batch["history", "observation", "state"][:, -1, :2].tolist() == [[3, 3], [2, 1]]
+    with pytest.raises(ValueError, match="at least one source"):
+        ConcatFrameSource([])
+    with pytest.raises(TypeError, match=r"sources\[1\]: expected a FrameSource"):
+        ConcatFrameSource([a, {0: 3}])

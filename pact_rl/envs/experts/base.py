@@ -9,6 +9,15 @@ slerp, gripper lerp) over control steps, and then emits one action per step:
   current joint positions — the joint-space expert therefore follows the same plan as the ee one.
 
 A subclass implements ``plan(env) -> {"left": [Waypoint...], "right": [Waypoint...]}``.
+
+DAgger labels (``relabel``): the expert's command at a state someone else's policy reached. The
+expert starts from the episode's first state as always, is then shown the visited states in order
+(the simulator put at each one), and at each asks ``replan(t)`` whether its plan still applies —
+an arm far from where the plan has it, a grasp that missed, an object that moved or dropped. A
+task's expert that can re-plan returns a new plan from the current state there (its remaining
+phases, their nominal times kept where they can still be met, shifted where not); the label is the
+plan's target at the next control step through IK from the current joints, exactly as ``act``.
+On the expert's own trajectory nothing triggers, so the labels are its actions bit for bit.
 Quaternion helpers below express orientations as world-frame rotations applied to the start pose.
 """
 
@@ -87,6 +96,7 @@ class ScriptedExpert(abc.ABC):
         self.task = env.task
         self._plan = None
         self._t = 0
+        self.replans: list[tuple[int, str]] = []  # (control step, reason) of each relabel re-plan
 
     @abc.abstractmethod
     def plan(self, env) -> dict[str, list[Waypoint]]:
@@ -102,6 +112,35 @@ class ScriptedExpert(abc.ABC):
         """Plan from the current (first) state of the episode."""
         self._plan = self.plan(self.env)
         self._t = 0
+        self.replans = []
+
+    # ------------------------------------------------------------------ DAgger labels
+    def replan(self, t: int) -> tuple[dict[str, list[Waypoint]], str] | None:
+        """``(plan, reason)``: a new plan from the env's current state at control step ``t``, where
+        the current plan no longer applies (``plan`` ``None``: the task cannot be done from here);
+        ``None`` keeps the current plan. Experts that cannot re-plan raise ``NotImplementedError``."""
+        raise NotImplementedError(f"{type(self).__name__} (task {self.task.name!r}) cannot re-plan from "
+                                  "off-plan states, so it cannot label DAgger rollouts")
+
+    def relabel(self, t: int) -> np.ndarray | None:
+        """The expert's command at control step ``t`` from the env's current state (a DAgger label).
+
+        Call ``reset()`` with the env at the episode's first state, then ``relabel(0)``,
+        ``relabel(1)``, ... with the env put at each visited state in turn (the states of one
+        rollout, in order). Returns the command in the env's action mode, or ``None`` where the
+        task can no longer be done from this state (e.g. the object left the table), so the rollout
+        should be cut there. Every re-plan is appended to ``replans``."""
+        if self._plan is None:
+            raise RuntimeError("relabel: call reset() at the episode's first state first")
+        new = self.replan(t)
+        if new is not None:
+            plan, reason = new
+            if plan is None:
+                return None
+            self._plan = plan
+            self.replans.append((int(t), reason))
+        self._t = t
+        return self.next_action()
 
     def target(self, t: int) -> np.ndarray:
         """The planned end-effector action (16-D ee layout) at control step ``t``."""

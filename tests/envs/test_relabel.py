@@ -1,0 +1,156 @@
+"""DAgger labels: the scripted expert's command at states someone else reached (``relabel``).
+
+On the expert's own trajectory the labels are its actions bit for bit and nothing re-plans; from
+the off-plan states a policy reaches (a late start, the descent stopped 3.5 cm high — the shipped
+policy's failure — the cube pushed away) the labels, executed, finish the task, and each re-plan
+names its cause; DART-level noise (σ = 0.02 rad) triggers none; a cube off the table ends them.
+"""
+
+import numpy as np
+import pytest
+
+from pact_rl.envs import make_dm_env, make_expert
+from pact_rl.envs.experts.aloha import GRASP_LINK_Z
+
+
+def _env(seed, task="transfer_cube", max_steps=400):
+    return make_dm_env(task, cameras=(), seed=seed, max_steps=max_steps)
+
+
+def _run_relabelled(seed, perturb=None):
+    """Execute the expert's labels (through ``perturb(t, label, env, expert, rng)`` where given)."""
+    env = _env(seed)
+    expert = make_expert(env)
+    ts = env.reset()
+    expert.reset()
+    rng = np.random.default_rng(seed)
+    t = 0
+    while not ts.last():
+        label = expert.relabel(t)
+        assert label is not None, f"labels cut at step {t}"
+        ts = env.step(label if perturb is None else perturb(t, label, env, expert, rng))
+        t += 1
+    return bool(ts.observation["success"]), expert.replans
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_labels_on_the_experts_own_trajectory_are_its_actions(seed):
+    env = _env(seed)
+    expert = make_expert(env)
+    ts = env.reset()
+    acts = []
+    while not ts.last():
+        acts.append(expert.act(ts))
+        ts = env.step(acts[-1])
+    success, replans = _run_relabelled(seed)
+    env2 = _env(seed)
+    relabeller = make_expert(env2)
+    ts = env2.reset()
+    relabeller.reset()
+    labels = []
+    while not ts.last():
+        labels.append(relabeller.relabel(len(labels)))
+        ts = env2.step(labels[-1])
+    assert success and replans == [] and relabeller.replans == []
+    np.testing.assert_array_equal(np.array(labels), np.array(acts))
+
+
+def _hold_start(t, label, env, expert, rng):  # a policy that starts 60 steps late
+    return expert.ee_to_joint(expert.target(0)) if t < 60 else label
+
+
+def _stop_high(t, label, env, expert, rng):  # the descent stops 3.5 cm high, then closes there
+    if 40 <= t < 120:
+        ee = expert.target(t + 1).copy()
+        ee[10] = max(ee[10], GRASP_LINK_Z + 0.035)
+        return expert.ee_to_joint(ee)
+    return label
+
+
+def _push_cube(t, label, env, expert, rng):  # the cube slides 3 cm before the grasp
+    if t == 30:
+        env.physics.named.data.qpos["box_joint"][0] += 0.03
+    return label
+
+
+@pytest.mark.parametrize("perturb, reason", [(_hold_start, "the right arm is off its path"),
+                                             (_stop_high, "the descent did not reach the grasp"),
+                                             (_push_cube, "the cube moved")])
+def test_labels_recover_from_off_plan_states(perturb, reason):
+    for seed in (1, 4):
+        success, replans = _run_relabelled(seed, perturb)
+        assert success, (seed, replans)
+        assert replans and replans[0][1] == reason, replans
+
+
+def test_the_label_after_a_missed_descent_opens_and_goes_down():
+    """The shipped policy's failure: its descent stops above the cube (here 5 cm) and it closes there.
+    Shown those states, the expert re-plans; its label then re-opens the right gripper and heads
+    down to the cube (not on with the plan: lift, closed), and executing the labels succeeds."""
+    env = _env(2)
+    expert = make_expert(env)
+    policy = make_expert(env)  # the "policy": the plan with its descent stopped high
+    ts = env.reset()
+    expert.reset()
+    policy.reset()
+    for t in range(105):
+        expert.relabel(t)
+        ee = policy.target(t + 1).copy()
+        ee[10] = max(ee[10], GRASP_LINK_Z + 0.05)
+        ts = env.step(policy.ee_to_joint(ee))
+    assert [r for _, r in expert.replans] == ["the descent did not reach the grasp"]
+    grip_now = env.task.joint_state(env.physics)[0][13]
+    z_now = env.task.ee_pose(env.physics)[10]
+    assert grip_now < 0.5  # closed on nothing
+    label = expert.relabel(105)
+    assert label[13] > grip_now  # re-opening
+    t = 105
+    while not ts.last():
+        ts = env.step(label)
+        t += 1
+        if env.task.ee_pose(env.physics)[10] < z_now - 0.02:
+            break
+        label = expert.relabel(t)
+    assert env.task.ee_pose(env.physics)[10] < z_now - 0.02  # and down toward the cube
+    while not ts.last():
+        ts = env.step(expert.relabel(t))
+        t += 1
+    assert ts.observation["success"]
+
+
+def test_dart_noise_triggers_no_replan():
+    def noisy(t, label, env, expert, rng):
+        a = np.array(label)
+        a[np.r_[0:6, 7:13]] += rng.normal(0.0, 0.02, 12)
+        return a
+
+    for seed in (0, 3):
+        success, replans = _run_relabelled(seed, noisy)
+        assert success and replans == [], replans
+
+
+def test_labels_end_where_the_cube_left_the_table():
+    env = _env(0)
+    expert = make_expert(env)
+    env.reset()
+    expert.reset()
+    assert expert.relabel(0) is not None
+    env.physics.named.data.qpos["box_joint"][:3] = [0.0, 1.2, 0.02]  # beyond the table's far edge
+    env.physics.forward()
+    assert expert.relabel(1) is None
+
+
+def test_an_expert_that_cannot_replan_says_so():
+    env = _env(0, task="insertion")
+    expert = make_expert(env)
+    env.reset()
+    expert.reset()
+    with pytest.raises(NotImplementedError, match="insertion"):
+        expert.relabel(0)
+
+
+def test_relabel_needs_the_first_state_plan():
+    env = _env(0)
+    env.reset()
+    with pytest.raises(RuntimeError, match="reset"):
+        make_expert(env).relabel(0)
