@@ -11,26 +11,19 @@ import pytest
 
 from pact_rl.envs import make_dm_env, make_expert
 from pact_rl.envs.experts.aloha import GRASP_LINK_Z
+from tests.recipe_loader import load_recipe
 
 
 def _env(seed, task="transfer_cube", max_steps=400):
     return make_dm_env(task, cameras=(), seed=seed, max_steps=max_steps)
 
 
+RECOVERY = load_recipe("relabel_recovery")  # the perturbations, and the run that executes the labels
+
+
 def _run_relabelled(seed, perturb=None):
-    """Execute the expert's labels (through ``perturb(t, label, env, expert, rng)`` where given)."""
-    env = _env(seed)
-    expert = make_expert(env)
-    ts = env.reset()
-    expert.reset()
-    rng = np.random.default_rng(seed)
-    t = 0
-    while not ts.last():
-        label = expert.relabel(t)
-        assert label is not None, f"labels cut at step {t}"
-        ts = env.step(label if perturb is None else perturb(t, label, env, expert, rng))
-        t += 1
-    return bool(ts.observation["success"]), expert.replans
+    success, _, replans = RECOVERY.run("transfer_cube", seed, perturb)
+    return success, replans
 
 
 @pytest.mark.parametrize("seed", [0, 7])
@@ -42,7 +35,6 @@ def test_labels_on_the_experts_own_trajectory_are_its_actions(seed):
     while not ts.last():
         acts.append(expert.act(ts))
         ts = env.step(acts[-1])
-    success, replans = _run_relabelled(seed)
     env2 = _env(seed)
     relabeller = make_expert(env2)
     ts = env2.reset()
@@ -51,31 +43,13 @@ def test_labels_on_the_experts_own_trajectory_are_its_actions(seed):
     while not ts.last():
         labels.append(relabeller.relabel(len(labels)))
         ts = env2.step(labels[-1])
-    assert success and replans == [] and relabeller.replans == []
+    assert ts.observation["success"] and relabeller.replans == []
     np.testing.assert_array_equal(np.array(labels), np.array(acts))
 
 
-def _hold_start(t, label, env, expert, rng):  # a policy that starts 60 steps late
-    return expert.ee_to_joint(expert.target(0)) if t < 60 else label
-
-
-def _stop_high(t, label, env, expert, rng):  # the descent stops 3.5 cm high, then closes there
-    if 40 <= t < 120:
-        ee = expert.target(t + 1).copy()
-        ee[10] = max(ee[10], GRASP_LINK_Z + 0.035)
-        return expert.ee_to_joint(ee)
-    return label
-
-
-def _push_cube(t, label, env, expert, rng):  # the cube slides 3 cm before the grasp
-    if t == 30:
-        env.physics.named.data.qpos["box_joint"][0] += 0.03
-    return label
-
-
-@pytest.mark.parametrize("perturb, reason", [(_hold_start, "the right arm is off its path"),
-                                             (_stop_high, "the descent did not reach the grasp"),
-                                             (_push_cube, "the cube moved")])
+@pytest.mark.parametrize("perturb, reason", [(RECOVERY.late_start, "the right arm is off its path"),
+                                             (RECOVERY.stopped_high, "the descent did not reach the grasp"),
+                                             (RECOVERY.cube_pushed, "the cube moved")])
 def test_labels_recover_from_off_plan_states(perturb, reason):
     for seed in (1, 4):
         success, replans = _run_relabelled(seed, perturb)
@@ -119,13 +93,8 @@ def test_the_label_after_a_missed_descent_opens_and_goes_down():
 
 
 def test_dart_noise_triggers_no_replan():
-    def noisy(t, label, env, expert, rng):
-        a = np.array(label)
-        a[np.r_[0:6, 7:13]] += rng.normal(0.0, 0.02, 12)
-        return a
-
     for seed in (0, 3):
-        success, replans = _run_relabelled(seed, noisy)
+        success, replans = _run_relabelled(seed, RECOVERY.arm_noise(0.02))
         assert success and replans == [], replans
 
 
