@@ -429,9 +429,15 @@ def load_init(cfg: TrainWAMConfig, encoder, flow, codec, device: str = "cpu") ->
 
 
 def check_resumed_init(cfg: TrainWAMConfig, ckpt: Path) -> dict | None:
-    """On ``--resume``: ``model.init`` must be the one the run started with (the checkpoint's
-    ``train_config``); returns the checkpoint's ``"init"`` record (None for a run without)."""
+    """On ``--resume``: ``model.init`` and ``data.extra_roots`` must be the ones the run started with
+    (the checkpoint's ``train_config``; other extras would change the data the run resumes in);
+    returns the checkpoint's ``"init"`` record (None for a run without)."""
     meta = json.loads((ckpt / "policy" / "policy.json").read_text())
+    extras = meta.get("train_config", {}).get("data", {}).get("extra_roots", [])
+    now = [training.portable_path(r) for r in cfg.data.extra_roots]
+    if extras != now:
+        raise ValueError(f"data.extra_roots: the run {ckpt.parent.parent} was started with {extras}; "
+                         f"resume it with the same (got {now})")
     started = meta.get("train_config", {}).get("model", {}).get("init")
     if started != init_record_path(cfg.model.init):
         raise ValueError(f"model.init: the run {ckpt.parent.parent} was started with model.init {started!r}; "

@@ -488,6 +488,9 @@ def test_extra_root_episodes_are_training_data(train_wam, setup, tmp_path):
     actions = torch.cat([_episode_actions(setup / "ds", train), _episode_actions(extra, range(extra_ds.num_episodes))])
     mean = Normalizer.load(policy / "normalizers" / "action.json").stats["mean"]
     assert torch.allclose(mean.double(), actions.mean(0), atol=1e-6)
+    # resuming without the extra root would train the rest on other data: refused, by name
+    with pytest.raises(ValueError, match=r"data.extra_roots: the run .* was started with"):
+        train_wam.cli(_args(setup, out, "--max-steps", "3", "--resume"))
 
 
 def test_extra_root_must_match_the_dataset(train_wam, setup, tmp_path, monkeypatch):
