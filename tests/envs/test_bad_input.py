@@ -85,6 +85,10 @@ def test_divergence_in_torchrl_env_is_terminated_failure():
 
 def test_truncation_at_step_limit():
     env = make_env("transfer_cube", cameras=(), seed=0, max_steps=7)
-    td = env.rollout(50, break_when_any_done=True)
+
+    def hold(td):  # keep the joints where they are: no random action can end the episode early
+        return td.set("action", td["observation", "state"].clone())
+
+    td = env.rollout(50, hold, break_when_any_done=True)
     assert td.shape[0] == 7
     assert td["next", "truncated"][-1].item() and not td["next", "terminated"][-1].item()
