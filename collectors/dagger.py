@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from pact_rl.data.lerobot import IMAGE_PREFIX, LeRobotWriter, check_new_dataset_dir
-from pact_rl.data.record import EXECUTED_ACTION, SIM_META, _features
+from pact_rl.data.record import EXECUTED_ACTION, SIM_META, recording_features
 from pact_rl.envs import constants as C
 from pact_rl.errors import UsageError
 
@@ -107,7 +107,6 @@ def label_rollout(dm_env, sim_states: np.ndarray, episode_seed: int) -> tuple[np
     labels, cut = [], None
     for t, state in enumerate(sim_states):
         dm_env._set_physics_state(state)
-        dm_env._step_count = t
         label = expert.relabel(t)
         if label is None:
             cut = f"step {t}: the task can no longer be done from here"
@@ -147,7 +146,7 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
     label_env = make_dm_env(task, variant=variant, cameras=(), action_mode="joint", max_steps=max_steps)
     sim_dim = len(label_env._get_physics_state())
     probe = make_dm_env(task, **env_kw)
-    features = _features(probe, cameras, "joint", sim_dim, executed=True)
+    features = recording_features(probe, cameras, "joint", sim_dim, executed=True)
     probe.close()
     writer = LeRobotWriter(out, fps=C.FPS, features=features, robot_type="aloha_viperx_bimanual_sim")
     bar = None

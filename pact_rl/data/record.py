@@ -51,7 +51,9 @@ class CollectReport:
     discarded_seeds: list[int]
 
 
-def _features(env, cameras, action_mode, sim_dim: int, *, executed: bool = False) -> dict:
+def recording_features(env, cameras, action_mode, sim_dim: int, *, executed: bool = False) -> dict:
+    """The LeRobot features of a recording of ``env`` (``executed``: with ``sim.action``, the
+    commands that ran where they differ from the ``action`` labels: action noise, DAgger)."""
     s = env.task.image_size
     names = list(C.JOINT_NAMES if action_mode == "joint" else C.EE_NAMES)
     feats = {
@@ -178,7 +180,7 @@ def collect(task: str, *, out: str | Path, episodes: int, variant: str = "clean"
     probe = make_dm_env(task, variant=variant, action_mode=action_mode, cameras=cameras,
                         image_size=image_size, seed=seed)
     sim_dim = len(probe._get_physics_state())
-    features = _features(probe, cameras, action_mode, sim_dim, executed=sigma > 0)
+    features = recording_features(probe, cameras, action_mode, sim_dim, executed=sigma > 0)
     writer = LeRobotWriter(out, fps=C.FPS, features=features,
                            robot_type="aloha_viperx_bimanual_sim", **writer_kwargs)
     probe.close()
