@@ -273,6 +273,7 @@ def cmd_demo(args) -> int:
             raise SystemExit(f"pact-rl demo: error: {e}") from None
         return 0
 
+    args.task = args.task or "transfer_cube"
     from pact_rl.envs import CAMERAS
     from pact_rl.envs import constants as C
     from pact_rl.envs import make_dm_env
@@ -800,7 +801,9 @@ def build_parser() -> argparse.ArgumentParser:
     from pact_rl.precision import add_bf16_argument
 
     p.add_argument("--expert", action="store_true", help="run the task's scripted expert instead of the model")
-    p.add_argument("--task", default="transfer_cube", choices=TASKS, help="the bimanual task (pact-rl tasks)")
+    p.add_argument("--task", default=None, choices=TASKS,
+                   help="the bimanual task (pact-rl tasks; default: the one --checkpoint was trained on, "
+                        "transfer_cube for --expert)")
     p.add_argument("--seed", type=int, default=0, help="env seed (of the first episode; episode i: seed + i)")
     p.add_argument("--out", default="runs/demo", type=out_folder,
                    help="output folder (<protocol>/eval_info.json, recordings, the sheet and the plot)")

@@ -31,6 +31,7 @@ __all__ = ["DEFAULT_POLICY", "DEFAULT_PROTOCOLS", "run_demo", "forecast_sheet", 
            "read_recording", "Recording", "demo_table"]
 
 DEFAULT_POLICY = "tiny-transfer-cube"
+DEFAULT_TASK = "transfer_cube"  # where the checkpoint records no training task
 DEFAULT_PROTOCOLS = ("pr", "full")
 CHECKPOINTS = (4, 8, 12, 16)
 STATUS_COLOURS = {"A": (46, 160, 67), "R": (207, 34, 46), "U": (219, 141, 0), "-": (140, 140, 140)}
@@ -342,13 +343,15 @@ def default_reviewer(checkpoint: str) -> str:
                             f"pass --reviewer-checkpoint PATH (a folder written by recipes/train_reviewer.py)")
 
 
-def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
+def run_demo(*, task: str | None = None, seed: int = 0, episodes: int = 2,
              protocols=DEFAULT_PROTOCOLS, checkpoint: str = DEFAULT_POLICY, reviewer_checkpoint: str | None = None,
              workers: int | None = None, max_steps: int = 400, out: str | Path = "runs/demo",
              cameras=("top",), image_size: int = 96, bf16="auto", progress: bool = True, echo=print) -> dict:
     """Run the demo (module docstring); returns ``{"infos": {protocol: eval_info}, "sheet",
     "plot", "wall_s", "precision"}``. ``checkpoint``: a shipped policy name or a checkpoint folder;
-    ``bf16``: ``"auto"`` (bf16 autocast only where the CPU computes it natively,
+    ``task``: the env task (default: the one the checkpoint was trained on, where it records one,
+    else ``transfer_cube``, so ``checkpoint="tiny-insertion"`` runs insertion); ``bf16``: ``"auto"``
+    (bf16 autocast only where the CPU computes it natively,
     ``pact_rl.precision.resolve_bf16``), ``"true"`` or ``"false"``; ``reviewer_checkpoint``: a
     reviewer folder or a shipped policy name (default: the reviewer shipped with ``checkpoint``);
     ``workers``: env workers per protocol (default ``min(episodes, 2)``); ``echo``: where the
@@ -357,6 +360,11 @@ def run_demo(*, task: str = "transfer_cube", seed: int = 0, episodes: int = 2,
     from pact_rl.precision import resolve_bf16
 
     echo = echo or (lambda *a, **k: None)
+    if task is None:  # the checkpoint's own task (an unknown checkpoint fails here, naming the shipped ones)
+        from pact_rl import pretrained
+        from pact_rl.collectors.eval_info import trained_task
+
+        task = trained_task(pretrained.resolve(checkpoint)) or DEFAULT_TASK
     precision = resolve_bf16(bf16, "cpu")  # once, for every protocol; a bad value fails here
     protocols = tuple(protocols)
     if not protocols:

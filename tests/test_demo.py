@@ -72,3 +72,44 @@ def test_model_demo_end_to_end(tmp_path, capsys):
     assert out.startswith(f"precision: {auto.reason}\n")
     for protocol in ("pr", "full"):
         assert json.loads((tmp_path / protocol / "eval_info.json").read_text())["precision"] == auto.as_dict()
+
+
+class _Ran(Exception):
+    pass
+
+
+@pytest.mark.parametrize("recorded, given, expected", [
+    ("insertion", None, "insertion"),          # a second shipped model runs its own task by default
+    ("insertion", "transfer_cube", "transfer_cube"),  # --task still wins (evaluate then checks the match)
+    (None, None, "transfer_cube"),             # a checkpoint that records no task: the default task
+])
+def test_model_demo_task_defaults_to_the_checkpoints(tmp_path, monkeypatch, recorded, given, expected):
+    import importlib
+
+    from pact_rl.demo import run_demo
+
+    ev = importlib.import_module("pact_rl.collectors.evaluate")  # the module (the package exports the function)
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    meta = {"format": "pact_rl.policy/1"}
+    if recorded:
+        meta["dataset"] = {"env": {"task": recorded, "variant": "clean"}}
+    (ckpt / "policy.json").write_text(json.dumps(meta))
+    seen = []
+
+    def fake_evaluate(cfg):
+        seen.append(cfg.task)
+        raise _Ran
+
+    monkeypatch.setattr(ev, "evaluate", fake_evaluate)
+    with pytest.raises(_Ran):
+        run_demo(task=given, checkpoint=str(ckpt), protocols=("full",), episodes=1, echo=None, out=tmp_path / "o")
+    assert seen == [expected]
+
+
+def test_model_demo_unknown_checkpoint_names_the_shipped_ones(tmp_path):
+    from pact_rl.demo import run_demo
+
+    with pytest.raises(FileNotFoundError, match="tiny-transfer-cube"):
+        run_demo(checkpoint="no-such-model", protocols=("full",), echo=None, out=tmp_path)
