@@ -4,15 +4,17 @@
 Each perturbation stands for a way a policy leaves the expert's plan:
 
 * ``late_start``: it holds the start pose for 60 control steps;
-* ``stopped_high``: its descent stops 3.5 cm above the grasp and it closes there (the shipped
-  model's failure), control steps 40-119;
-* ``cube_pushed``: the cube slides 3 cm along x at control step 30;
+* ``stopped_high``: its right arm's descent stops 3.5 cm above the grasp and it closes there (the
+  shipped transfer_cube model's failure), control steps 40-119;
+* ``cube_pushed`` (transfer_cube): the cube slides 3 cm along x at control step 30;
+* ``peg_pushed``, ``socket_pushed`` (insertion): the peg, the socket slides 3 cm along y at control
+  step 30;
 * ``noise_<σ>``: every executed command gets N(0, σ²) on the 12 arm joints (σ in rad).
 
 Prints, per perturbation, the successes over the seeds, the steps and the re-plans by cause; also
 the time-indexed expert (``act``, no re-planning) under the same noise, for comparison.
 
-    MUJOCO_GL=egl python recipes/relabel_recovery.py [--task transfer_cube] [--seeds 10] [--noise 0.02 0.03]
+    MUJOCO_GL=egl python recipes/relabel_recovery.py [--task transfer_cube|insertion] [--seeds 10] [--noise 0.02 0.03]
 """
 
 from __future__ import annotations
@@ -49,6 +51,20 @@ def cube_pushed(t, label, env, expert, rng):
     return label
 
 
+def peg_pushed(t, label, env, expert, rng):
+    """At step 30 the peg slides 3 cm along +y (insertion)."""
+    if t == 30:
+        env.physics.named.data.qpos["peg_joint"][1] += 0.03
+    return label
+
+
+def socket_pushed(t, label, env, expert, rng):
+    """At step 30 the socket slides 3 cm along +y (insertion)."""
+    if t == 30:
+        env.physics.named.data.qpos["socket_joint"][1] += 0.03
+    return label
+
+
 def arm_noise(sigma: float):
     """Every command + N(0, σ²) on the arm joints (not the grippers)."""
     def perturb(t, label, env, expert, rng):
@@ -58,7 +74,11 @@ def arm_noise(sigma: float):
     return perturb
 
 
-PERTURBATIONS = {"late_start": late_start, "stopped_high": stopped_high, "cube_pushed": cube_pushed}
+PERTURBATIONS = {  # per task
+    "transfer_cube": {"late_start": late_start, "stopped_high": stopped_high, "cube_pushed": cube_pushed},
+    "insertion": {"late_start": late_start, "stopped_high": stopped_high, "peg_pushed": peg_pushed,
+                  "socket_pushed": socket_pushed},
+}
 
 
 def run(task: str, seed: int, perturb=None, *, replan: bool = True, max_steps: int = 400):
@@ -87,7 +107,9 @@ def main(argv=None) -> dict:
     p.add_argument("--noise", type=float, nargs="*", default=[0.02, 0.03], help="arm noise σ (rad) to run")
     p.add_argument("--json", help="also write the results here")
     a = p.parse_args(argv)
-    cases = dict(PERTURBATIONS)
+    if a.task not in PERTURBATIONS:
+        p.error(f"--task: one of {sorted(PERTURBATIONS)} (the tasks whose expert re-plans)")
+    cases = dict(PERTURBATIONS[a.task])
     cases.update({f"noise_{s:g}": arm_noise(s) for s in a.noise})
     results = {}
     for name, perturb in cases.items():

@@ -4,6 +4,8 @@ Both experts read the objects' table positions once, on the first time step, and
 waypoints in the world frame (metres, w-x-y-z quaternions, normalized gripper 0 closed .. 1 open)
 at control steps of 50 Hz; ``ScriptedExpert`` interpolates them and emits ee targets or, through
 the env's IK, joint targets. The plans are deterministic functions of the initial object positions.
+Both experts also re-plan from off-plan states, for DAgger labels (``ScriptedExpert.relabel``;
+the shared parts in ``ReplanningExpert``).
 
 Grasps from the table are made from straight above: the gripper points down and stops with its
 fingertips ``GRASP_TIP_HEIGHT`` above the table top (z = 0), so the short objects (cube 4 cm, peg
@@ -69,7 +71,95 @@ def steps_for(dist: float, speed: float, minimum: int) -> int:
     return max(int(math.ceil(dist / speed)), minimum)
 
 
-class TransferCubeExpert(ScriptedExpert):
+class ReplanningExpert(ScriptedExpert):
+    """What the two ALOHA experts share to re-plan from off-plan states (DAgger labels, ``relabel``).
+
+    A subclass sets the nominal times of its top-down grasp (``T_HOVER``, ``T_GRASP``,
+    ``T_CLOSED``, ``T_SETTLED``), ``TRACK_TOL`` and ``HOLD_DIST``, and keeps its phase state in
+    ``self._phase`` (set in ``plan``); the helpers below build the plan's phases again from a
+    current pose, keeping those times where they can still be met and shifting them where not."""
+
+    OPENED = 0.9  # normalized gripper above which it counts as open
+    PERSIST = 5  # control steps in a row a condition must hold before it re-plans (not a jolt)
+    V_MOVE, W_MOVE = 0.004, 0.03  # m and rad per control step of a free move (>= 10 steps)
+    V_DESCEND = 0.08 / 30  # m per step of the descent onto the grasp (the plans' 8 cm in 30 steps)
+
+    def _pose(self, side: str) -> tuple[np.ndarray, np.ndarray, float]:
+        """(gripper_link position, quaternion, normalized gripper opening) of ``side`` now."""
+        ee = self.task.ee_pose(self.env.physics)
+        i = (0 if side == "left" else 1) * 8
+        return ee[i: i + 3].copy(), ee[i + 3: i + 7].copy(), float(ee[i + 7])
+
+    def _holds(self, pose, obj: np.ndarray, hang: float, grip: tuple[float, float]) -> bool:
+        """The fingers at ``pose`` pinch the object centred at ``obj``: the gripper opening within
+        ``grip``, and ``obj`` within ``HOLD_DIST`` of their pinch point, ``hang`` along the
+        gripper's local x from the gripper_link (where the centre of an object grasped from above
+        lies). Geometric, as finger contacts flicker."""
+        xyz, quat, g = pose
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, quat)
+        pinch = xyz + rot.reshape(3, 3) @ np.array([hang, 0.0, 0.0])
+        return grip[0] < g < grip[1] and float(np.linalg.norm(obj - pinch)) < self.HOLD_DIST
+
+    def _move(self, t: int, p, q, to, quat, nominal: int) -> int:
+        """Arrival time of a free move from (p, q) to (to, quat) started at ``t``."""
+        return max(nominal, t + steps_for(float(np.linalg.norm(to - p)), self.V_MOVE, 10),
+                   t + int(math.ceil(quat_angle(q, quat) / self.W_MOVE)))
+
+    def _off_path(self, side: str, pose, t: int) -> bool:
+        i = (0 if side == "left" else 1) * 8
+        return float(np.linalg.norm(pose[0] - self.target(t)[i: i + 3])) > self.TRACK_TOL
+
+    def _persisting(self, seen: dict[str, bool]) -> str | None:
+        """Counts each condition of ``seen`` now true (reset where false); the first that has held
+        ``PERSIST`` steps in a row, else ``None``."""
+        counts = self._phase.setdefault("counts", {})
+        for name, now in seen.items():
+            counts[name] = counts.get(name, 0) + 1 if now else 0
+        return next((name for name in seen if counts[name] >= self.PERSIST), None)
+
+    def _grasp_from(self, t: int, pose, grasp: np.ndarray, down: np.ndarray) -> tuple[list[Waypoint], dict]:
+        """An arm at ``pose`` (not holding its object): open (where closed, rising 2 cm where below
+        the hover height), over ``grasp`` 8 cm up, down, close, settle; with the new phase times."""
+        p, q, g = pose
+        hover = grasp + [0, 0, 0.08]
+        wps, tt = [Waypoint(t, p, q, g)], t
+        if g < self.OPENED:  # open first, rising 2 cm where below the hover height
+            up = p + [0, 0, 0.02] if p[2] < hover[2] else p
+            tt += 10
+            wps.append(Waypoint(tt, up, q, OPEN))
+            p = up
+        over = (np.linalg.norm(p[:2] - grasp[:2]) < 0.01 and grasp[2] - 0.005 <= p[2] <= hover[2] + 0.01
+                and quat_angle(q, down) < 0.1)
+        if not over:
+            tt = self._move(tt, p, q, hover, down, self.T_HOVER)
+            wps.append(Waypoint(tt, hover, down, OPEN))
+            p = hover
+        t_grasp = max(self.T_GRASP, tt + steps_for(float(np.linalg.norm(grasp - p)), self.V_DESCEND, 5))
+        t_closed = max(self.T_CLOSED, t_grasp + self.T_CLOSED - self.T_GRASP)
+        t_settled = max(self.T_SETTLED, t_closed + self.T_SETTLED - self.T_CLOSED)
+        wps += [Waypoint(t_grasp, grasp, down, OPEN), Waypoint(t_closed, grasp, down, CLOSED),
+                Waypoint(t_settled, grasp, down, CLOSED)]
+        return wps, dict(mode="grasp", grasp_xy=grasp[:2].copy(), t_grasp=t_grasp, t_closed=t_closed,
+                         t_settled=t_settled)
+
+    def _lift_and_carry(self, t: int, p, q, down, lift_z: float, v_lift: float, t_lifted: int,
+                        dest: np.ndarray, t_dest: int) -> tuple[list[Waypoint], int]:
+        """An arm holding its object at (p, q): straight up to ``lift_z`` (where below it and not
+        over ``dest`` already; at ``v_lift`` per step, by ``t_lifted`` at the earliest), then to
+        ``dest`` (by ``t_dest`` at the earliest), closed; with the arrival time."""
+        wps, tt = [Waypoint(t, p, q, CLOSED)], t
+        if p[2] < lift_z - 0.01 and np.linalg.norm(p[:2] - dest[:2]) > 0.01:
+            lift = np.r_[p[:2], lift_z]
+            tt = max(t_lifted, tt + steps_for(lift_z - p[2], v_lift, 5))
+            wps.append(Waypoint(tt, lift, down, CLOSED))
+            p = lift
+        tt = self._move(tt, p, q if len(wps) == 1 else down, dest, down, t_dest)
+        wps.append(Waypoint(tt, dest, down, CLOSED))
+        return wps, tt
+
+
+class TransferCubeExpert(ReplanningExpert):
     """Right arm picks the cube, lifts it to ``MEET`` and the left arm grasps it there.
 
     Phases (control steps):
@@ -100,10 +190,7 @@ class TransferCubeExpert(ScriptedExpert):
     MOVED_TOL = 0.01  # m, cube xy from the planned grasp before the fingers close
     HOLD_DIST = 0.025  # m, cube centre from the right fingers' pinch point while held (the expert's: ~1 mm)
     HOLD_GRIP = (0.3, 0.8)  # normalized right gripper pinching a 4 cm cube (the expert's ~0.6; empty: 0.1)
-    OPENED = 0.9  # normalized gripper above which it counts as open
-    PERSIST = 5  # control steps in a row a condition must hold before it re-plans (not a jolt)
-    V_MOVE, W_MOVE = 0.004, 0.03  # m and rad per control step of a free move (>= 10 steps)
-    V_DESCEND = 0.08 / 30  # m per step of the descent onto the grasp (the plan's 8 cm in 30 steps)
+    # OPENED, PERSIST, V_MOVE, W_MOVE, V_DESCEND: ReplanningExpert's
     V_SLIDE = LEFT_STANDOFF / 30  # m per step of the left's slide onto the cube
 
     def plan(self, env):
@@ -133,67 +220,23 @@ class TransferCubeExpert(ScriptedExpert):
         return {"left": left, "right": right}
 
     # ------------------------------------------------------------------ re-planning (relabel)
-    def _pose(self, side: str) -> tuple[np.ndarray, np.ndarray, float]:
-        """(gripper_link position, quaternion, normalized gripper opening) of ``side`` now."""
-        ee = self.task.ee_pose(self.env.physics)
-        i = (0 if side == "left" else 1) * 8
-        return ee[i: i + 3].copy(), ee[i + 3: i + 7].copy(), float(ee[i + 7])
-
-    def _holds(self, right, box: np.ndarray) -> bool:
+    def _holds_cube(self, right, box: np.ndarray) -> bool:
         """The right fingers pinch the cube: closed, and the cube centre at their pinch point."""
-        xyz, quat, grip = right
-        rot = np.empty(9)
-        mujoco.mju_quat2Mat(rot, quat)
-        pinch = xyz + rot.reshape(3, 3) @ np.array([GRASP_LINK_Z - self.CUBE_HALF, 0.0, 0.0])
-        return self.HOLD_GRIP[0] < grip < self.HOLD_GRIP[1] and float(np.linalg.norm(box - pinch)) < self.HOLD_DIST
-
-    def _move(self, t: int, p, q, to, quat, nominal: int) -> int:
-        """Arrival time of a free move from (p, q) to (to, quat) started at ``t``."""
-        return max(nominal, t + steps_for(float(np.linalg.norm(to - p)), self.V_MOVE, 10),
-                   t + int(math.ceil(quat_angle(q, quat) / self.W_MOVE)))
+        return self._holds(right, box, GRASP_LINK_Z - self.CUBE_HALF, self.HOLD_GRIP)
 
     def _carry_plan(self, t: int, p, q) -> tuple[list[Waypoint], int]:
         """Right, holding the cube at (p, q): straight up to the hand-over height, then to ``MEET``."""
-        down = pointing_down("right", yaw=90)
         carry = self.MEET + [0, 0, GRASP_LINK_Z - self.CUBE_HALF]
-        wps, tt = [Waypoint(t, p, q, CLOSED)], t
-        if p[2] < carry[2] - 0.01 and np.linalg.norm(p[:2] - carry[:2]) > 0.01:
-            lift = np.r_[p[:2], carry[2]]
-            v_lift = (carry[2] - GRASP_LINK_Z) / (self.T_LIFTED - self.T_SETTLED)
-            tt = max(self.T_LIFTED, tt + steps_for(carry[2] - p[2], v_lift, 5))
-            wps.append(Waypoint(tt, lift, down, CLOSED))
-            p = lift
-        tt = self._move(tt, p, q if len(wps) == 1 else down, carry, down, self.T_MEET)
-        wps.append(Waypoint(tt, carry, down, CLOSED))
-        return wps, tt
+        v_lift = (carry[2] - GRASP_LINK_Z) / (self.T_LIFTED - self.T_SETTLED)
+        return self._lift_and_carry(t, p, q, pointing_down("right", yaw=90), carry[2], v_lift, self.T_LIFTED,
+                                    carry, self.T_MEET)
 
     def _grasp_plan(self, t: int, right, box_xy) -> tuple[list[Waypoint], dict]:
         """Right, not holding the cube: open (where closed), over the cube, down, close, settle,
         then lift and carry; with the phase times of the new plan."""
-        p, q, g = right
         down = pointing_down("right", yaw=90)
-        grasp = np.r_[box_xy, GRASP_LINK_Z]
-        hover = grasp + [0, 0, 0.08]
-        wps, tt = [Waypoint(t, p, q, g)], t
-        if g < self.OPENED:  # open first, rising 2 cm where below the hover height
-            up = p + [0, 0, 0.02] if p[2] < hover[2] else p
-            tt += 10
-            wps.append(Waypoint(tt, up, q, OPEN))
-            p = up
-        over = (np.linalg.norm(p[:2] - grasp[:2]) < 0.01 and grasp[2] - 0.005 <= p[2] <= hover[2] + 0.01
-                and quat_angle(q, down) < 0.1)
-        if not over:
-            tt = self._move(tt, p, q, hover, down, self.T_HOVER)
-            wps.append(Waypoint(tt, hover, down, OPEN))
-            p = hover
-        t_grasp = max(self.T_GRASP, tt + steps_for(float(np.linalg.norm(grasp - p)), self.V_DESCEND, 5))
-        t_closed = max(self.T_CLOSED, t_grasp + 15)
-        t_settled = max(self.T_SETTLED, t_closed + 10)
-        wps += [Waypoint(t_grasp, grasp, down, OPEN), Waypoint(t_closed, grasp, down, CLOSED),
-                Waypoint(t_settled, grasp, down, CLOSED)]
-        carry, t_meet = self._carry_plan(t_settled, grasp, down)
-        phase = dict(mode="grasp", grasp_xy=grasp[:2].copy(), t_grasp=t_grasp, t_closed=t_closed,
-                     t_settled=t_settled, t_meet=t_meet)
+        wps, phase = self._grasp_from(t, right, np.r_[box_xy, GRASP_LINK_Z], down)
+        carry, phase["t_meet"] = self._carry_plan(phase["t_settled"], wps[-1].xyz, down)
         return wps + carry[1:], phase
 
     def _left_plan(self, t: int, left, t_meet: int) -> tuple[list[Waypoint], int]:
@@ -218,10 +261,6 @@ class TransferCubeExpert(ScriptedExpert):
         wps.append(Waypoint(t_closed, left_in, LEFT_LEVEL, CLOSED))
         return wps, t_closed
 
-    def _off_path(self, side: str, pose, t: int) -> bool:
-        i = (0 if side == "left" else 1) * 8
-        return float(np.linalg.norm(pose[0] - self.target(t)[i: i + 3])) > self.TRACK_TOL
-
     def replan(self, t: int):
         """Re-plan where the state left the plan (see ``ScriptedExpert.relabel``): the cube moved
         before the grasp, the descent stopped short of it, the grasp missed, the cube dropped, an
@@ -234,7 +273,7 @@ class TransferCubeExpert(ScriptedExpert):
         if self.task.stage(physics) >= 3:
             return None
         right, left = self._pose("right"), self._pose("left")
-        held = self._holds(right, box)
+        held = self._holds_cube(right, box)
         grasp = np.r_[ph["grasp_xy"], GRASP_LINK_Z]
         # what a re-plan answers; the ones a jolt can fake must hold PERSIST steps in a row
         seen = {
@@ -248,12 +287,9 @@ class TransferCubeExpert(ScriptedExpert):
             "the right arm is off its path": (ph["mode"] == "carry" or t < ph["t_grasp"])
                 and self._off_path("right", right, t),
         }
-        counts = ph.setdefault("counts", {})
-        for name, now in seen.items():
-            counts[name] = counts.get(name, 0) + 1 if now else 0
+        reason = self._persisting(seen)
         if ph["mode"] == "grasp" and t >= ph["t_settled"] and held:
             ph["mode"] = "carry"  # the plan goes on: lift and carry
-        reason = next((name for name in seen if counts[name] >= self.PERSIST), None)
         if reason == "the cube is held already":
             ph["mode"] = "carry"
         elif reason == "the cube dropped":
@@ -270,18 +306,16 @@ class TransferCubeExpert(ScriptedExpert):
             return {"left": left_wps, "right": right_wps}, reason
         left_seen = {"the left arm is off its path": self._off_path("left", left, t),
                      "the left closed without the cube": t >= ph["t_left_closed"] and ph["mode"] == "carry"}
-        for name, now in left_seen.items():
-            counts[name] = counts.get(name, 0) + 1 if now else 0
-        reason = next((name for name in left_seen if counts[name] >= self.PERSIST), None)
+        reason = self._persisting(left_seen)
         if reason is None:
             return None
         for name in left_seen:
-            counts[name] = 0
+            ph["counts"][name] = 0
         left_wps, ph["t_left_closed"] = self._left_plan(t, left, max(ph["t_meet"], t))
         return {"left": left_wps, "right": self._plan["right"]}, reason
 
 
-class InsertionExpert(ScriptedExpert):
+class InsertionExpert(ReplanningExpert):
     """Left arm lifts the socket, right arm lifts the peg, and the right pushes the peg in along -x.
 
     Both objects lie along world x; both grippers grasp them at their centres from above, pinching
@@ -305,6 +339,21 @@ class InsertionExpert(ScriptedExpert):
     PIN_HALF_LENGTH = 0.04  # m, pin end face distance from the socket centre along x
     PRE_GAP = 0.015  # m, peg tip short of the socket mouth before the push
     PUSH_PAST = 0.01  # m, final peg tip depth beyond the pin's end face
+    LIFT = 0.1  # m, straight lift off the table after the grasp
+
+    # Re-planning (DAgger labels, ``relabel``). The plan's nominal times (control steps) are kept
+    # where a re-plan can still meet them and shifted where it cannot; T_HOLD: the left holds the
+    # socket at SOCKET_MEET and the right is at ``pre``:
+    T_HOVER, T_GRASP, T_CLOSED, T_SETTLED, T_LIFTED, T_HOLD = 60, 90, 105, 115, 150, 190
+    T_PUSH, T_INSERTED = 220, 300
+    TRACK_TOL = 0.04  # m, gripper from the plan's target before a re-plan (the expert's own: < 1.9 cm)
+    ARRIVE_TOL = 0.012  # m, gripper from the grasp once the descent is done (the expert's: < 7.5 mm)
+    MOVED_TOL = 0.01  # m, object xy from the planned grasp before the fingers close (the expert's: 0)
+    HOLD_DIST = 0.025  # m, object centre from the fingers' pinch point while held (the expert's: < 2.2 mm)
+    # normalized gripper pinching the 4.4 cm wide socket (left) and the 2 cm peg (right); the
+    # expert's: 0.65-0.67 and 0.35-0.36; closed on nothing: 0.1
+    HOLD_GRIP = {"left": (0.5, 0.8), "right": (0.2, 0.5)}
+    OBJECT = {"left": "socket", "right": "peg"}
 
     def plan(self, env):
         start_l, quat_l = self.start_pose("left")
@@ -312,16 +361,8 @@ class InsertionExpert(ScriptedExpert):
         down_l, down_r = pointing_down("left"), pointing_down("right")
         socket = np.r_[table_xy(env, "socket"), GRASP_LINK_Z]
         peg = np.r_[table_xy(env, "peg"), GRASP_LINK_Z]
-        lift = np.array([0, 0, 0.1])
-        # gripper_link above the object centre once grasped
-        hang_socket = GRASP_LINK_Z - self.SOCKET_REST_Z
-        hang_peg = GRASP_LINK_Z - self.PEG_HALF[2]
-        hold = self.SOCKET_MEET + [0, 0, hang_socket]
-        # peg centre x (relative to the socket centre) before and after the push
-        pre_x = self.SOCKET_HALF_LENGTH + self.PRE_GAP + self.PEG_HALF[0]
-        in_x = self.PIN_HALF_LENGTH - self.PUSH_PAST + self.PEG_HALF[0]
-        pre = self.SOCKET_MEET + [pre_x, 0, hang_peg]
-        inserted = self.SOCKET_MEET + [in_x, 0, hang_peg]
+        lift = np.array([0, 0, self.LIFT])
+        hold, pre, inserted = self._targets()
         left = [
             Waypoint(0, start_l, quat_l, OPEN),
             *top_down_grasp(socket, down_l, (60, 90, 105, 115)),
@@ -336,4 +377,131 @@ class InsertionExpert(ScriptedExpert):
             Waypoint(220, pre, down_r, CLOSED),
             Waypoint(300, inserted, down_r, CLOSED),
         ]
+        grasp = dict(mode="grasp", t_grasp=self.T_GRASP, t_closed=self.T_CLOSED, t_settled=self.T_SETTLED,
+                     t_arrive=self.T_HOLD)
+        self._phase = dict(left=dict(grasp, grasp_xy=socket[:2].copy()),
+                           right=dict(grasp, grasp_xy=peg[:2].copy(), t_push=self.T_PUSH))
         return {"left": left, "right": right}
+
+    def _hang(self, side: str) -> float:
+        """Height of the gripper_link above the centre of its object once grasped from above."""
+        return GRASP_LINK_Z - (self.SOCKET_REST_Z if side == "left" else self.PEG_HALF[2])
+
+    def _targets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """gripper_link positions: the left holding the socket at ``SOCKET_MEET``; the right with
+        the peg before the push (``pre``) and after it (``inserted``)."""
+        hold = self.SOCKET_MEET + [0, 0, self._hang("left")]
+        # peg centre x (relative to the socket centre) before and after the push
+        pre_x = self.SOCKET_HALF_LENGTH + self.PRE_GAP + self.PEG_HALF[0]
+        in_x = self.PIN_HALF_LENGTH - self.PUSH_PAST + self.PEG_HALF[0]
+        pre = self.SOCKET_MEET + [pre_x, 0, self._hang("right")]
+        inserted = self.SOCKET_MEET + [in_x, 0, self._hang("right")]
+        return hold, pre, inserted
+
+    # ------------------------------------------------------------------ re-planning (relabel)
+    def _carry_plan(self, side: str, t: int, p, q) -> tuple[list[Waypoint], int]:
+        """``side``, holding its object at (p, q): straight up by ``LIFT`` over the table (where
+        lower), then to its hold (left) or ``pre`` (right); with the arrival time. An arm there
+        already since its planned arrival stays, and keeps that arrival time."""
+        hold, pre, _ = self._targets()
+        dest, down, ph = hold if side == "left" else pre, pointing_down(side), self._phase[side]
+        if (ph["mode"] == "carry" and ph["t_arrive"] <= t and np.linalg.norm(p - dest) < 0.01
+                and quat_angle(q, down) < 0.1):
+            return [Waypoint(t, p, q, CLOSED), Waypoint(t + 1, dest, down, CLOSED)], ph["t_arrive"]
+        v_lift = self.LIFT / (self.T_LIFTED - self.T_SETTLED)
+        return self._lift_and_carry(t, p, q, down, GRASP_LINK_Z + self.LIFT, v_lift, self.T_LIFTED, dest,
+                                    self.T_HOLD)
+
+    def _arm_plan(self, side: str, t: int, pose, obj: np.ndarray) -> list[Waypoint]:
+        """``side`` from ``pose`` in its phase's mode: holding (carry) its object, lift and carry;
+        not (grasp), open where closed, over ``obj``, down, close, settle, lift and carry — or,
+        where it is closing on its object at the planned grasp already, go on closing and settle
+        (the other arm's re-plan does not undo a grasp). Updates the phase's times; the right's
+        push is appended by ``_push_plan``."""
+        ph = self._phase[side]
+        p, q, _ = pose
+        if ph["mode"] == "carry":
+            wps, ph["t_arrive"] = self._carry_plan(side, t, p, q)
+            return wps
+        down = pointing_down(side)
+        grasp = np.r_[ph["grasp_xy"], GRASP_LINK_Z]
+        if ph["t_grasp"] <= t < ph["t_settled"] and np.linalg.norm(p - grasp) < self.ARRIVE_TOL:
+            wps = [Waypoint(t, p, q, self.target(t)[(0 if side == "left" else 1) * 8 + 7])]  # as planned
+            if t < ph["t_closed"]:
+                wps.append(Waypoint(ph["t_closed"], grasp, down, CLOSED))
+            wps.append(Waypoint(ph["t_settled"], grasp, down, CLOSED))
+        else:
+            wps, new = self._grasp_from(t, pose, np.r_[obj[:2], GRASP_LINK_Z], down)
+            ph.update(new)
+        carry, ph["t_arrive"] = self._carry_plan(side, ph["t_settled"], wps[-1].xyz, down)
+        return wps + carry[1:]
+
+    def _push_plan(self, t: int, pose, peg: np.ndarray, t_left: int) -> list[Waypoint]:
+        """Right, holding the peg: to ``pre``, settle until the left has held the socket at
+        ``SOCKET_MEET`` (from ``t_left``) as long as the plan's settle, then the plan's push. Straight
+        on in from where it already is on the push line, once that settle is over."""
+        _, pre, inserted = self._targets()
+        ph = self._phase["right"]
+        p, q, _ = pose
+        down = pointing_down("right")
+        settle = self.T_PUSH - self.T_HOLD
+        on_line = (np.linalg.norm(p[1:] - pre[1:]) < 0.01 and inserted[0] - 0.01 <= p[0] <= pre[0] + 0.01
+                   and quat_angle(q, down) < 0.1)
+        if ph["mode"] == "carry" and on_line and t >= max(self.T_PUSH, t_left + settle):
+            v_push = (pre[0] - inserted[0]) / (self.T_INSERTED - self.T_PUSH)
+            ph["t_push"] = t
+            t_end = max(self.T_INSERTED, t + steps_for(float(np.linalg.norm(inserted - p)), v_push, 3))
+            return [Waypoint(t, p, q, CLOSED), Waypoint(t_end, inserted, down, CLOSED)]
+        wps = self._arm_plan("right", t, pose, peg)
+        ph["t_push"] = max(self.T_PUSH, ph["t_arrive"] + settle, t_left + settle)
+        return wps + [Waypoint(ph["t_push"], pre, down, CLOSED),
+                      Waypoint(ph["t_push"] + self.T_INSERTED - self.T_PUSH, inserted, down, CLOSED)]
+
+    def replan(self, t: int):
+        """Re-plan where the state left the plan (see ``ScriptedExpert.relabel``), per arm: its
+        object moved before the grasp, the descent stopped short of it, the grasp missed, the
+        object dropped, or the arm is more than ``TRACK_TOL`` off its path; a re-plan rebuilds both
+        arms from their current poses (the right's push waits for the left to hold the socket at
+        ``SOCKET_MEET``). The peg or the socket off the table ends the labels. Once the peg
+        touches the socket in the air (stage 3; the pin, stage 4, is the success) the plan runs out."""
+        physics, ph = self.env.physics, self._phase
+        objs = {side: physics.named.data.xpos[name].copy() for side, name in self.OBJECT.items()}
+        for side, xyz in objs.items():
+            if xyz[2] < -0.02 or not (TABLE_X[0] <= xyz[0] <= TABLE_X[1] and TABLE_Y[0] <= xyz[1] <= TABLE_Y[1]):
+                return None, f"the {self.OBJECT[side]} left the table"
+        if self.task.stage(physics) >= 3:
+            return None
+        poses = {side: self._pose(side) for side in self.OBJECT}
+        held, seen = {}, {}
+        # what a re-plan answers, per arm; each must hold PERSIST steps in a row (not a jolt)
+        for side, name in self.OBJECT.items():
+            a, pose = ph[side], poses[side]
+            held[side] = self._holds(pose, objs[side], self._hang(side), self.HOLD_GRIP[side])
+            grasp = np.r_[a["grasp_xy"], GRASP_LINK_Z]
+            grasping = a["mode"] == "grasp"
+            seen.update({
+                f"the {name} is held already": grasping and t < a["t_grasp"] and held[side],
+                f"the {name} moved": grasping and t < a["t_grasp"]
+                    and np.linalg.norm(objs[side][:2] - a["grasp_xy"]) > self.MOVED_TOL,
+                f"the {side} descent did not reach the grasp": grasping
+                    and a["t_grasp"] + 5 <= t < a["t_closed"] and np.linalg.norm(pose[0] - grasp) > self.ARRIVE_TOL,
+                f"the {side} grasp missed": grasping and t >= a["t_settled"] and not held[side],
+                f"the {name} dropped": a["mode"] == "carry" and not held[side],
+                f"the {side} arm is off its path": (a["mode"] == "carry" or t < a["t_grasp"])
+                    and self._off_path(side, pose, t),
+            })
+        reason = self._persisting(seen)
+        for side in self.OBJECT:
+            if ph[side]["mode"] == "grasp" and t >= ph[side]["t_settled"] and held[side]:
+                ph[side]["mode"] = "carry"  # the plan goes on: lift and carry
+        if reason is None:
+            return None
+        for side, name in self.OBJECT.items():
+            if reason == f"the {name} is held already":
+                ph[side]["mode"] = "carry"
+            elif reason == f"the {name} dropped":
+                ph[side]["mode"] = "grasp"
+        ph["counts"] = {}
+        left = self._arm_plan("left", t, poses["left"], objs["left"])
+        right = self._push_plan(t, poses["right"], objs["right"], ph["left"]["t_arrive"])
+        return {"left": left, "right": right}, reason
