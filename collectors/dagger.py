@@ -138,6 +138,7 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
     check_new_dataset_dir(out, field="out")
     gen = torch.Generator().manual_seed(int(noise_seed))
     model = load_policy(policy, steps=steps, bf16=bf16, generator=gen)
+    model.previews = False  # the rollouts keep no previews (the same chunks, without the decoder's cost)
     cameras = tuple(model.cameras)
     size = model.history_encoder.config.image_size
     env_kw = dict(variant=variant, cameras=cameras, image_size=size, action_mode="joint")

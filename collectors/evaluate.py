@@ -401,6 +401,10 @@ def _build_proposer(cfg: EvalConfig):
     if isinstance(cfg.proposer, TensorDictModuleBase):
         return cfg.proposer
     opts = {"seed": cfg.seed, **cfg.proposer_options}
+    if cfg.proposer == "policy" and "previews" not in opts:
+        # the fixed-prefix protocols read the previews only for recordings: skip their decoding
+        # (~10% of the main process in a Full evaluation; the chunks are the same)
+        opts["previews"] = cfg.protocol == "pr" or bool(cfg.record)
     if isinstance(cfg.proposer, str):
         return make_proposer(cfg.proposer, **cfg.env_config, **opts)
     proposer = cfg.proposer(**cfg.env_config, **opts)

@@ -210,6 +210,21 @@ class PactWAMPolicy(TensorDictSequential):
         self.bf16 = bf16
         self.metadata = dict(metadata or {})
         self.decodes_previews = joint and codec is not None
+        self.previews = True
+
+    @property
+    def previews(self) -> bool:
+        """Whether the forward decodes the previews ``("forecast", "image", cam)`` (where there is a
+        codec). ``False`` skips the decoder: the chunk and the forecast latents are the same, nothing
+        else is drawn (the decoder is deterministic). ``pact_rl.collectors.evaluate`` turns it off where
+        nobody reads them (the fixed-prefix protocols without recordings)."""
+        return self._previews
+
+    @previews.setter
+    def previews(self, value) -> None:
+        if not isinstance(value, bool):
+            raise TypeError(f"previews: expected a bool, got {type(value).__name__} {value!r}")
+        self._previews = value
 
     @property
     def sampler(self) -> JointFlowSampler:
@@ -325,6 +340,8 @@ class PactWAMPolicy(TensorDictSequential):
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
         device = next(self.parameters()).device.type
         with torch.autocast(device, dtype=torch.bfloat16, enabled=self.bf16):
+            if self.decodes_previews and not self.previews:  # encoder and sampler only
+                return self.sampler(self.history_encoder(tensordict))
             return super().forward(tensordict, *args, **kwargs)
 
 
@@ -428,11 +445,13 @@ def assemble_policy(meta: dict, encoder: HistoryEncoder, flow, codec: TiTokVAE |
 def policy_proposer(task: str, *, checkpoint: Annotated[str, Option(example="tiny-transfer-cube")],
                     cameras=("top",), image_size: int = 96, action_mode: str = "joint", seed: int = 0,
                     steps: int = 10, bf16: Annotated[bool | str | None, Option(parse=bf16_setting)] = "auto",
-                    temperature: float = 1.0,
+                    temperature: float = 1.0, previews: bool = True,
                     variant: str = "clean", instructions: str = "train", max_steps: int | None = None) -> PactWAMPolicy:
     """Proposer factory of a trained policy for ``pact_rl.collectors.evaluate`` (registered there as
     ``"policy"``; options ``checkpoint``, ``steps``, ``bf16``, ``temperature`` (the sampler's τ: starting
-    noise ``N(0, τ²)``, default 1; recorded with the run's ``proposer_options``); ``variant``, ``instructions`` and
+    noise ``N(0, τ²)``, default 1; recorded with the run's ``proposer_options``), ``previews`` (decode the
+    previews, :attr:`PactWAMPolicy.previews`; the evaluation passes ``False`` where nobody reads them);
+    ``variant``, ``instructions`` and
     ``max_steps`` are the env configuration every proposer is given, unused here). Its signature is
     what ``--proposer-option`` is checked against (:mod:`pact_rl.options`).
 
@@ -453,6 +472,7 @@ def policy_proposer(task: str, *, checkpoint: Annotated[str, Option(example="tin
     load = pretrained.load if pretrained.is_shipped(root) else load_policy
     policy = load(root, steps=steps, bf16=precision, generator=gen)
     policy.sampler.temperature = temperature
+    policy.previews = previews
     missing = [c for c in policy.cameras if c not in tuple(cameras)]
     if missing:
         raise ValueError(f"cameras: the policy at {checkpoint} reads cameras {list(policy.cameras)}; the "

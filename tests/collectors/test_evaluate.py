@@ -518,3 +518,32 @@ def test_progress_moves_per_step_and_shows_the_running_success(monkeypatch):
     assert all(n == 0 for n, _ in seen[:i - 1])
     assert [n for n, _ in itertools.groupby(n for n, _ in seen[i + 1:])] == list(range(11, 21))  # step by step
     assert seen[-1] == (20, "episodes 2/2, success 0/2")
+
+
+class _Built(Exception):
+    pass
+
+
+@pytest.mark.parametrize("protocol, record, options, previews", [
+    ("full", False, {}, False),      # nobody reads the previews: their decoding is skipped
+    ("fixed6", False, {}, False),
+    ("full", True, {}, True),        # a recording keeps them
+    ("pr", False, {}, True),         # the reviewer reads them
+    ("full", False, {"previews": True}, True),  # an explicit option wins
+])
+def test_the_policy_decodes_previews_only_where_they_are_read(monkeypatch, tmp_path, protocol, record, options,
+                                                              previews):
+    seen = {}
+
+    def capture(name, **kwargs):
+        seen.update(kwargs)
+        raise _Built
+
+    monkeypatch.setattr(ev, "make_proposer", capture)
+    cfg = EvalConfig(task="transfer_cube", protocol=protocol, proposer="policy", record=record,
+                     proposer_options={"checkpoint": "tiny-transfer-cube", **options},
+                     reviewer="replay" if protocol == "pr" else None, image_size=96, max_steps=4, progress=False)
+    with pytest.raises(_Built):
+        ev._build_proposer(cfg)
+    assert seen["previews"] is previews
+    assert "previews" not in cfg.proposer_options or options  # the run's recorded options are the user's

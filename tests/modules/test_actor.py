@@ -250,3 +250,28 @@ def test_env_actor_runs_one_chunk_as_64_stride_correct_commands_equal_to_the_exe
     finally:
         batched.close()
     assert torch.equal(ex["vla_action", "env_chunk"][0, 0], actions)
+
+
+def test_previews_off_skips_the_decoder_and_changes_nothing_else(shipped_policy):
+    """``policy.previews = False``: no ``("forecast", "image", cam)``, the same chunk and forecast
+    latents for the same noise (the decoder draws nothing); the evaluation turns it off for the
+    fixed-prefix protocols without recordings (``tests/collectors``)."""
+    policy = shipped_policy
+    g = torch.Generator().manual_seed(1)
+    td = TensorDict({("history", "image", CAM): torch.randint(0, 256, (2, 16, 3, 96, 96), dtype=torch.uint8,
+                                                                generator=g),
+                     ("observation", "state"): torch.zeros(2, 14),
+                     "language_instruction": ["transfer the cube"] * 2}, batch_size=[2])
+    policy.sampler.generator.manual_seed(0)
+    on = policy(td.clone())
+    policy.previews = False
+    try:
+        policy.sampler.generator.manual_seed(0)
+        off = policy(td.clone())
+    finally:
+        policy.previews = True
+    assert ("forecast", "image", CAM) in on.keys(True) and ("forecast", "image", CAM) not in off.keys(True)
+    assert torch.equal(on["vla_action", "chunk"], off["vla_action", "chunk"])
+    assert torch.equal(on["forecast", "latents", CAM], off["forecast", "latents", CAM])
+    with pytest.raises(TypeError, match="previews: expected a bool"):
+        policy.previews = "no"
