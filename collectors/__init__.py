@@ -41,6 +41,6 @@ _EXPORTS = {
     "evaluate": ("evaluate", "EvalConfig"),
     "diagnostics": ("diagnose_review", "save_proposal", "load_proposals", "make_expert_proposals"),
     "harvest": ("harvest_proposals", "HarvestingProposer"),
-    "dagger": ("collect_dagger", "label_rollout", "rollout_policy"),
+    "dagger": ("collect_dagger", "label_rollout", "rollout_policy", "replan_summary"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, globals())

@@ -203,3 +203,38 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
                 "episodes": records}
         (root / SIM_META).write_text(json.dumps(meta, indent=2))
     return DaggerReport(root=str(root), episodes=done, wall_s=time.perf_counter() - t0)
+
+
+# Re-plans that only re-time or re-route an arm the policy moved along another path or at another
+# pace; the others say what went wrong with the task (the grasp, the cube, the hand-over).
+TRACKING_CAUSES = ("off its path", "is held already")
+
+
+def is_task_cause(reason: str) -> bool:
+    """Whether a re-plan's reason names a task event (a missed descent or grasp, a moved or dropped
+    object, a hand-over closed on nothing) rather than a tracking one (:data:`TRACKING_CAUSES`)."""
+    return not any(c in reason for c in TRACKING_CAUSES)
+
+
+def replan_summary(record: dict) -> dict:
+    """Where a policy's rollouts left the expert's plan, from a ``dagger`` record (a dataset's
+    ``meta/pact_rl.json``): ``{"episodes", "successes", "replans": {cause: n}, "failures_by_cause":
+    {first task cause: n}, "successes_by_cause": {...}}``, episodes grouped by their first task-level
+    re-plan (:func:`is_task_cause`; ``"none"`` where the expert only re-timed the arms). The first
+    task-level re-plan of a failure is the phase where it first went wrong."""
+    eps = record.get("episodes") or []
+    replans: dict[str, int] = {}
+    by = {True: {}, False: {}}
+    for e in eps:
+        for _, reason in e.get("replans") or []:
+            replans[reason] = replans.get(reason, 0) + 1
+        first = next((r for _, r in e.get("replans") or [] if is_task_cause(r)), "none")
+        group = by[bool(e.get("success"))]
+        group[first] = group.get(first, 0) + 1
+
+    def ranked(d):
+        return dict(sorted(d.items(), key=lambda kv: (-kv[1], kv[0])))
+
+    return {"episodes": len(eps), "successes": sum(bool(e.get("success")) for e in eps),
+            "replans": ranked(replans), "failures_by_cause": ranked(by[False]),
+            "successes_by_cause": ranked(by[True])}

@@ -381,7 +381,10 @@ def cmd_dataset_info(args) -> int:
         info["env"] = env
     dagger = recorded_dagger(args.root)
     if dagger is not None:  # collect_dagger's rollouts: the policy that acted, the expert's labels
+        from pact_rl.collectors.dagger import replan_summary
+
         info["dagger"] = dagger
+        info["dagger_summary"] = replan_summary(dagger)
     if args.json is True:
         emit_json(info, True)
         return 0
@@ -398,6 +401,12 @@ def cmd_dataset_info(args) -> int:
         print(f"dagger:   rollouts of {dagger.get('policy')} (Full, {len(eps)} episodes, "
               f"{sum(bool(e.get('success')) for e in eps)} successes, {sum(len(e.get('replans') or []) for e in eps)} "
               "expert re-plans); action = the expert's label, sim.action = the policy's command")
+        summary = info["dagger_summary"]
+        if summary["replans"]:
+            print("  re-plans by cause:   " + ", ".join(f"{r} {n}" for r, n in summary["replans"].items()))
+        if summary["failures_by_cause"]:
+            print("  failures by where they first left the plan: "
+                  + ", ".join(f"{r} {n}" for r, n in summary["failures_by_cause"].items()))
     print(f"episodes: {info['episodes']}   frames: {info['frames']}   fps: {info['fps']}")
     print(f"cameras:  {', '.join(info['cameras']) or '-'}")
     print(f"tasks ({len(info['tasks'])}):")

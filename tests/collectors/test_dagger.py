@@ -156,3 +156,26 @@ def test_bad_flags_name_themselves(tmp_path, flag, value):
     dg = load_recipe("dagger")
     with pytest.raises(SystemExit, match=flag):
         dg.main(["--demos", "d", "--codec", "c", "--policy", "p0", "--out", str(tmp_path), flag, value])
+
+
+def test_replan_summary_groups_episodes_by_where_they_first_left_the_plan():
+    from pact_rl.collectors.dagger import is_task_cause, replan_summary
+
+    record = {"episodes": [
+        {"success": False, "replans": [[7, "the right arm is off its path"], [89, "the descent did not reach the grasp"],
+                                       [240, "the left closed without the cube"]]},
+        {"success": False, "replans": [[94, "the cube is held already"], [238, "the left closed without the cube"]]},
+        {"success": False, "replans": [[10, "the left arm is off its path"]]},
+        {"success": True, "replans": [[89, "the descent did not reach the grasp"]]},
+        {"success": True, "replans": []},
+    ]}
+    s = replan_summary(record)
+    assert (s["episodes"], s["successes"]) == (5, 2)
+    assert s["failures_by_cause"] == {"none": 1, "the descent did not reach the grasp": 1,
+                                      "the left closed without the cube": 1}
+    assert s["successes_by_cause"] == {"none": 1, "the descent did not reach the grasp": 1}
+    assert s["replans"]["the left closed without the cube"] == 2 and sum(s["replans"].values()) == 7
+    assert list(s["replans"])[0] == "the descent did not reach the grasp"  # most frequent first, ties by name
+    assert not is_task_cause("the right arm is off its path") and is_task_cause("the cube dropped")
+    assert replan_summary({}) == {"episodes": 0, "successes": 0, "replans": {}, "failures_by_cause": {},
+                                  "successes_by_cause": {}}
