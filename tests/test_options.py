@@ -175,7 +175,7 @@ def test_open_factory_accepts_any_key_read_as_json():
 def test_the_shipped_factories_expose_their_keys():
     assert set(option_signature(proposer_factory("scripted")).params) >= {"noise", "bad_prob", "bad_scale", "seed"}
     assert not option_signature(proposer_factory("policy")).open  # no **kwargs: every key is checked
-    with pytest.raises(ValueError, match=r"known keys: bf16, checkpoint, seed, steps, temperature$"):
+    with pytest.raises(ValueError, match=r"known keys: bf16, checkpoint, previews, seed, steps, temperature$"):
         check_proposer_options("policy", {"stpes": "2"})
     assert check_proposer_options("policy", {"checkpoint": "x", "bf16": "False", "steps": "2"}) == \
         {"checkpoint": "x", "bf16": False, "steps": 2}
@@ -262,7 +262,7 @@ def test_cli_bad_bf16_value_is_refused(tmp_path):
 def test_cli_misspelled_and_missing_keys_are_refused(tmp_path):
     base = ["evaluate", "--protocol", "full", "--proposer", "policy"]
     _refused([*base, "--proposer-option", "checkpoint=tiny-transfer-cube", "--proposer-option", "stpes=2"], tmp_path,
-             r"--proposer-option stpes: unknown key; did you mean steps\? known keys: bf16, checkpoint, seed, steps, temperature$")
+             r"--proposer-option stpes: unknown key; did you mean steps\? known keys: bf16, checkpoint, previews, seed, steps, temperature$")
     _refused([*base, "--proposer-option", "chekpoint=tiny-transfer-cube"], tmp_path,
              r"--proposer-option chekpoint: unknown key; did you mean checkpoint\?")
     _refused(base, tmp_path, r"--proposer-option checkpoint: required \(policy proposer\), "
