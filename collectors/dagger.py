@@ -222,15 +222,13 @@ def replan_summary(record: dict) -> dict:
     {first task cause: n}, "successes_by_cause": {...}}``, episodes grouped by their first task-level
     re-plan (:func:`is_task_cause`; ``"none"`` where the expert only re-timed the arms). The first
     task-level re-plan of a failure is the phase where it first went wrong."""
+    from collections import Counter
+
     eps = record.get("episodes") or []
-    replans: dict[str, int] = {}
-    by = {True: {}, False: {}}
+    replans = Counter(reason for e in eps for _, reason in e.get("replans") or [])
+    by = {True: Counter(), False: Counter()}
     for e in eps:
-        for _, reason in e.get("replans") or []:
-            replans[reason] = replans.get(reason, 0) + 1
-        first = next((r for _, r in e.get("replans") or [] if is_task_cause(r)), "none")
-        group = by[bool(e.get("success"))]
-        group[first] = group.get(first, 0) + 1
+        by[bool(e.get("success"))][next((r for _, r in e.get("replans") or [] if is_task_cause(r)), "none")] += 1
 
     def ranked(d):
         return dict(sorted(d.items(), key=lambda kv: (-kv[1], kv[0])))
