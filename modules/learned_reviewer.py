@@ -43,6 +43,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import threading
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -271,6 +272,7 @@ class LearnedReviewer(Reviewer):
         self.calibration = calibration or Calibration()
         self.inputs = inputs or "previews"
         self.num_threads = num_threads
+        self._lock = threading.Lock()
         if num_threads is not None:  # process-wide: set once here, not from the review threads
             torch.set_num_threads(int(num_threads))
 
@@ -293,7 +295,11 @@ class LearnedReviewer(Reviewer):
     @torch.no_grad()
     def logits(self, request: ReviewRequest) -> torch.Tensor:
         td = request_tensordict(request, self.net.config)
-        return self.net(td).get(("review", "logits"))[0]
+        # The four reviews of a proposal arrive on four threads at once (collectors.review): one
+        # forward at a time, each with torch's intra-op threads, instead of four OpenMP teams
+        # oversubscribing the cores (the answers are the same either way).
+        with self._lock:
+            return self.net(td).get(("review", "logits"))[0]
 
     def review(self, request: ReviewRequest) -> ReviewAnswer:
         if request.horizon not in CHECKPOINTS:

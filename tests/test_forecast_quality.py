@@ -172,7 +172,8 @@ def result(fq, policy_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("fq_out")
     info = fq.main(["--checkpoint", str(policy_dir), "--task", TASK, "--episodes", "1", "--seed", "7",
                     "--decisions-per-episode", "2", "--max-steps", "48", "--image-size", str(SIZE),
-                    "--cameras", CAM, "--steps", "2", "--out", str(out), "--save-arrays", "--threads", "1"])
+                    "--cameras", CAM, "--steps", "2", "--out", str(out), "--save-arrays", "--threads", "1",
+                    "--bf16", "false"])  # the tests recompute in fp32: bf16 (auto on AVX512_BF16/AMX) rounds differently
     return out, info
 
 
@@ -193,12 +194,14 @@ def test_forecast_index_h_minus_1_is_the_frame_after_h_policy_steps_at_a_stride(
     assert fq.reached(fq.Replay(now={CAM: now}, real={CAM: real[:30]}, stride=S), hs) == [4, 8]
 
 
-def test_recipe_writes_the_metrics_json(result, policy_dir):
+def test_recipe_writes_the_metrics_json(fq, result, policy_dir):
     out, info = result
     data = json.loads((out / "forecast_quality.json").read_text())
     assert data["format"] == "pact_rl.forecast_quality/1" and data["checkpoint"] == str(policy_dir)
     assert data["config"]["decisions_per_episode"] == 2 and data["config"]["image_size"] == SIZE
-    assert data["config"]["bf16"] == "auto" and data["precision"]["requested"] == "auto"
+    # the fixture forces fp32 (the recomputations below are fp32); the default is auto
+    assert data["config"]["bf16"] is False and data["precision"]["requested"] == "false"
+    assert not data["precision"]["bf16"] and fq.ForecastQualityConfig(checkpoint="c", out="o").bf16 == "auto"
     assert data["planned_decisions"] == [0, 2] and data["decisions"] == 2 and len(data["records"]) == 2
     assert [r["step"] for r in data["records"]] == [0, 32]
     assert data["object_bodies"] == ["box"] and data["horizons"] == [4, 8, 12, 16]
