@@ -273,7 +273,9 @@ def cmd_demo(args) -> int:
             raise SystemExit(f"pact-rl demo: error: {e}") from None
         return 0
 
-    args.task = args.task or "transfer_cube"
+    from pact_rl.demo import DEFAULT_TASK
+
+    args.task = args.task or DEFAULT_TASK
     from pact_rl.envs import CAMERAS
     from pact_rl.envs import constants as C
     from pact_rl.envs import make_dm_env

@@ -17,6 +17,12 @@ Round r (1..``--rounds``), all under ``<out>/round<r>/``:
 Then ``<out>/table.md`` (``recipes/report_wam.py``): one row per round, round 0 being the given
 policy where ``<out>/round0/eval_val`` exists (``--eval-start`` evaluates it first).
 
+``--control`` adds the equal-windows control DAgger has to beat: ``<out>/control/train``, the given
+policy fine-tuned on the demonstrations alone for as many windows as all the rounds together
+(``rounds x windows``, the same ``--set`` overrides), evaluated like the rounds
+(``<out>/control/eval_val``; the table's row ``demos_only``). Without it a gain of round r cannot be
+told from the gain of r x ``--windows`` more training on the demonstrations.
+
 Resumable: each part is skipped when its output is complete (the rollouts' ``meta/info.json``,
 the training run's ``run.json`` saying finished, ``eval_info.json``), and a training run that
 stopped early is resumed (``--resume``). Every command is printed before it runs; ``--dry-run``
@@ -57,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-episodes", type=int, default=100)
     p.add_argument("--workers", type=int, default=2, help="evaluation env workers")
     p.add_argument("--eval-start", action="store_true", help="also evaluate --policy itself (round 0)")
+    p.add_argument("--control", action="store_true",
+                   help="also fine-tune --policy on the demos alone for rounds x windows, and evaluate it")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train_wam overrides, every round")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     return p
@@ -103,9 +111,10 @@ def rollout_command(a, policy, out: Path, seed: int) -> list[str]:
     return [sys.executable, "-c", code, str(policy), a.task, str(out), str(a.episodes), str(seed), str(a.max_steps)]
 
 
-def train_command(a, policy, rollouts: list[Path], out: Path, resume: bool) -> list[str]:
+def train_command(a, policy, rollouts: list[Path], out: Path, resume: bool, rounds: int = 1) -> list[str]:
+    """``rounds`` x ``--windows`` windows (1 for a round; all the rounds for the control)."""
     cmd = [sys.executable, str(HERE / "train_wam.py"), "--root", a.demos, "--codec", a.codec, "--out", str(out),
-           "--init", str(policy), "--max-steps", str(a.windows // a.batch_size),
+           "--init", str(policy), "--max-steps", str(rounds * (a.windows // a.batch_size)),
            "--set", f"train.batch_size={a.batch_size}", "--set", "train.ckpt_every=0",
            "--set", "train.ckpt_every_min=10", "--set", "eval.every=0"]
     for r in rollouts:
@@ -142,6 +151,14 @@ def plan(a) -> list[tuple[str, list[str] | None]]:
         if not (rdir / "eval_val" / "eval_info.json").is_file():
             steps.append((f"round {r}: evaluate", evaluate_command(a, nxt, rdir / "eval_val")))
         policy = nxt
+    if a.control:  # after the rounds: the demos alone, from the same policy, for all their windows
+        train = out / "control" / "train"
+        if not finished(train):
+            steps.append(("control: train on the demos alone", train_command(
+                a, a.policy, [], train, resume=last_policy(train) is not None, rounds=a.rounds)))
+            steps.append(("control: evaluate", None))
+        elif not (out / "control" / "eval_val" / "eval_info.json").is_file():
+            steps.append(("control: evaluate", evaluate_command(a, last_policy(train), out / "control" / "eval_val")))
     return steps
 
 
@@ -153,6 +170,9 @@ def table_command(a) -> list[str] | None:
         if (d / "eval_info.json").is_file():
             dirs.append(str(d))
             labels += ["--label", f"round{r}"]
+    if (out / "control" / "eval_val" / "eval_info.json").is_file():
+        dirs.append(str(out / "control" / "eval_val"))
+        labels += ["--label", "demos_only"]
     if not dirs:
         return None
     return [sys.executable, str(HERE / "report_wam.py"), *dirs, *labels, "--out", str(out / "table")]

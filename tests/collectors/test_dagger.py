@@ -133,6 +133,34 @@ def test_the_plan_follows_what_is_on_disk(tmp_path):
         str(tmp_path / "round1" / "rollouts"), str(tmp_path / "round2" / "rollouts")]
 
 
+def test_the_control_fine_tunes_on_the_demos_alone_for_all_the_rounds_windows(tmp_path):
+    dg, a = _args(tmp_path, "--control", "--set", "optim.lr=0.0002")
+    assert [w for w, _ in dg.plan(a)][-2:] == ["control: train on the demos alone", "control: evaluate"]
+    for r in (1, 2):  # both rounds done
+        (tmp_path / f"round{r}" / "rollouts" / "meta").mkdir(parents=True)
+        (tmp_path / f"round{r}" / "rollouts" / "meta" / "info.json").write_text("{}")
+        _finish_training(tmp_path / f"round{r}" / "train")
+        (tmp_path / f"round{r}" / "eval_val").mkdir()
+        (tmp_path / f"round{r}" / "eval_val" / "eval_info.json").write_text("{}")
+    steps = dg.plan(a)
+    assert [w for w, _ in steps] == ["control: train on the demos alone", "control: evaluate"]
+    train = steps[0][1]
+    assert train[train.index("--init") + 1] == "p0" and "--extra-root" not in train  # the given policy, demos only
+    assert train[train.index("--max-steps") + 1] == "4" and "optim.lr=0.0002" in train  # 2 rounds x 64 / 32
+    assert train[train.index("--out") + 1] == str(tmp_path / "control" / "train") and "--resume" not in train
+    (tmp_path / "control" / "train" / "checkpoints" / "step-00000001" / "policy").mkdir(parents=True)
+    assert "--resume" in dg.plan(a)[0][1]  # stopped early: resumed
+    _finish_training(tmp_path / "control" / "train", step=4)
+    (ev,) = dg.plan(a)
+    assert ev[0] == "control: evaluate" and ev[1][ev[1].index("--out") + 1] == str(tmp_path / "control" / "eval_val")
+    assert f"checkpoint={tmp_path / 'control' / 'train' / 'checkpoints' / 'step-00000004' / 'policy'}" in ev[1]
+    (tmp_path / "control" / "eval_val").mkdir()
+    (tmp_path / "control" / "eval_val" / "eval_info.json").write_text("{}")
+    assert dg.plan(a) == []
+    table = dg.table_command(a)
+    assert table[-4:-2] == ["--label", "demos_only"] and str(tmp_path / "control" / "eval_val") in table
+
+
 def test_dry_run_prints_and_runs_nothing(tmp_path, capsys):
     dg, _ = _args(tmp_path)
     assert dg.main(["--demos", "d", "--codec", "c", "--policy", "p0", "--out", str(tmp_path), "--dry-run"]) == 0
