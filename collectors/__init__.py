@@ -17,7 +17,8 @@ Where things live (``pact_rl.collectors.<file>``):
 * ``harvest``     — ``harvest_proposals``: a policy's own proposals from w/o-PR episodes, with decoded
   previews and replay labels (the diagnostic set and the learned reviewer's training data);
 * ``dagger``      — ``collect_dagger``: a policy's rollouts labelled by the scripted expert re-planned
-  from every visited state, written as a LeRobot dataset (one DAgger round's data).
+  from every visited state, with its open-loop plan from each (``plan.action``), written as a
+  LeRobot dataset (one DAgger round's data).
 
 The reviewers themselves (``VLMReviewer``, ``ReplayReviewer``) are TensorDict-side modules in
 ``pact_rl.modules.reviewers``. Names are imported lazily on first use; ``pact_rl.collectors.evaluate``

@@ -19,6 +19,16 @@ One DAgger round (Ross et al., 2011, with β = 0: the policy alone acts):
    replay a rollout exactly), ``next.reward`` the task stage, ``sim.state`` every state.
    ``meta/pact_rl.json`` holds the env record, a ``dagger`` record (the policy, its settings, the
    seeds, successes and re-plans) and the episodes' seeds.
+4. With ``plan`` (the default) each frame also holds ``plan.action``
+   (:data:`~pact_rl.data.windows.PLAN_FEATURE`, float32 ``[H, d_a]``): the expert's own open-loop
+   plan from that frame's state, after its re-plan there
+   (:meth:`~pact_rl.envs.experts.base.ScriptedExpert.planned_commands`, IK chained step by step
+   from the visited joints), at the policy's chunk pair times — row ``j`` is the command
+   ``a_{t+S(j+1)-1}`` with ``S`` the policy's ``action_stride`` and ``H`` its horizon (recorded in
+   the feature's ``info``: ``{"action_stride", "horizon"}``). ``action`` at frame ``t+S(j+1)-1`` is
+   the expert's label at the state the *policy* reached there; ``plan.action[t][j]`` is what the
+   expert itself would have commanded then, had it acted from frame ``t`` on: one coherent chunk
+   per frame (``data.dagger_targets="plan"`` of ``recipes/train_wam.py`` trains on it).
 
 Training aggregates: ``recipes/train_wam.py --root DEMOS --extra-root ROLLOUTS [--init POLICY]``
 trains on the demonstrations and every rollout episode; ``recipes/dagger.py`` runs the rounds.
@@ -39,6 +49,7 @@ import torch
 
 from pact_rl.data.lerobot import IMAGE_PREFIX, LeRobotWriter, check_new_dataset_dir
 from pact_rl.data.record import EXECUTED_ACTION, SIM_META, recording_features
+from pact_rl.data.windows import PLAN_FEATURE
 from pact_rl.envs import constants as C
 from pact_rl.errors import UsageError
 
@@ -64,6 +75,7 @@ class DaggerReport:
     root: str
     episodes: list[DaggerEpisode]
     wall_s: float
+    plan_cpu_s: float = 0.0  # CPU seconds spent on the plans (``plan.action``), all episodes
 
     @property
     def successes(self) -> int:
@@ -89,12 +101,18 @@ def rollout_policy(policy, env, seed: int, max_steps: int):
     return roll[0]
 
 
-def label_rollout(dm_env, sim_states: np.ndarray, episode_seed: int) -> tuple[np.ndarray, str | None, list]:
+def label_rollout(dm_env, sim_states: np.ndarray, episode_seed: int, *,
+                  plan: tuple[int, int] | None = None) -> tuple:
     """The expert's labels of one rollout: ``(labels [n, d_a], cut reason or None, replans)``.
 
     ``dm_env`` is a raw env of the rollout's task and env seed, not yet reset; ``sim_states`` the
     rollout's MuJoCo integration states, one per step. ``n`` < ``len(sim_states)`` where the task
-    could no longer be done (the reason says why)."""
+    could no longer be done (the reason says why).
+
+    ``plan=(S, H)``: also the expert's open-loop plan at each labelled frame, after its
+    ``relabel(t)`` there: ``planned_commands(t, S * H)`` at rows ``S-1, 2S-1, ..., HS-1`` (the
+    commands ``a_{t+S(j+1)-1}`` of the window's pairs), float64 ``[n, H, d_a]``, and the CPU seconds
+    those plans took, as a fourth and a fifth item."""
     from pact_rl.envs import make_expert
 
     dm_env.reset()
@@ -104,7 +122,12 @@ def label_rollout(dm_env, sim_states: np.ndarray, episode_seed: int) -> tuple[np
     dm_env._set_physics_state(sim_states[0])
     expert = make_expert(dm_env)
     expert.reset()  # the plan from the episode's first state, as the demonstrations had it
-    labels, cut = [], None
+    if plan is not None:
+        stride, horizon = (int(v) for v in plan)
+        if stride < 1 or horizon < 1:
+            raise ValueError(f"label_rollout: plan must be (action_stride >= 1, horizon >= 1), got {plan!r}")
+        pair_rows = stride * np.arange(1, horizon + 1) - 1
+    labels, plans, cut, plan_cpu_s = [], [], None, 0.0
     for t, state in enumerate(sim_states):
         dm_env._set_physics_state(state)
         label = expert.relabel(t)
@@ -112,13 +135,20 @@ def label_rollout(dm_env, sim_states: np.ndarray, episode_seed: int) -> tuple[np
             cut = f"step {t}: the task can no longer be done from here"
             break
         labels.append(np.asarray(label, dtype=np.float64))
+        if plan is not None:
+            c0 = time.process_time()
+            plans.append(expert.planned_commands(t, stride * horizon)[pair_rows])
+            plan_cpu_s += time.process_time() - c0
     d_a = dm_env.action_spec().shape[0]
-    return np.asarray(labels, dtype=np.float64).reshape(-1, d_a), cut, list(expert.replans)
+    out = np.asarray(labels, dtype=np.float64).reshape(-1, d_a), cut, list(expert.replans)
+    if plan is None:
+        return out
+    return (*out, np.asarray(plans, dtype=np.float64).reshape(-1, horizon, d_a), plan_cpu_s)
 
 
 def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: int = DEFAULT_SEED,
                    max_steps: int = 400, variant: str = "clean", steps: int = 10, bf16=False,
-                   noise_seed: int = 0, progress: bool = False) -> DaggerReport:
+                   noise_seed: int = 0, progress: bool = False, plan: bool = True) -> DaggerReport:
     """Roll ``policy`` out on ``episodes`` env seeds ``seed, seed+1, ...`` and write the rollouts,
     labelled by the task's scripted expert, as a LeRobot dataset at ``out`` (module docstring).
 
@@ -126,6 +156,9 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
     Euler steps and ``bf16``; its initial noise is seeded from ``noise_seed`` (and recorded).
     Checked first (``UsageError`` naming the argument): ``episodes`` >= 1, ``max_steps`` >= 1,
     ``seed`` >= 0, ``out`` new or empty. Every episode is written, successes and failures alike.
+    ``plan``: also write the expert's open-loop plan from every labelled frame (``plan.action``,
+    module docstring, step 4), at the policy's ``action_stride`` and horizon; the CPU time it takes
+    is ``DaggerReport.plan_cpu_s``.
     """
     from pact_rl.collectors.execution import make_batched_env
     from pact_rl.envs import make_dm_env
@@ -135,6 +168,8 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
                              ("noise_seed", noise_seed, 0)):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise UsageError(name, f"an integer >= {low}", value)
+    if not isinstance(plan, bool):
+        raise UsageError("plan", "True or False", plan)
     check_new_dataset_dir(out, field="out")
     gen = torch.Generator().manual_seed(int(noise_seed))
     model = load_policy(policy, steps=steps, bf16=bf16, generator=gen)
@@ -149,6 +184,12 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
     probe = make_dm_env(task, **env_kw)
     features = recording_features(probe, cameras, "joint", sim_dim, executed=True)
     probe.close()
+    plan_layout = None
+    if plan:
+        plan_layout = {"action_stride": int(model.action_stride), "horizon": int(model.horizon)}
+        d_a = features["action"]["shape"][0]
+        features[PLAN_FEATURE] = {"dtype": "float32", "shape": [plan_layout["horizon"], d_a], "names": None,
+                                  "info": dict(plan_layout)}
     writer = LeRobotWriter(out, fps=C.FPS, features=features, robot_type="aloha_viperx_bimanual_sim")
     bar = None
     if progress:
@@ -158,6 +199,7 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
     t0 = time.perf_counter()
     done: list[DaggerEpisode] = []
     records = []
+    plan_cpu_s = 0.0
     try:
         for i in range(episodes):
             s = seed + i
@@ -165,7 +207,12 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
             episode_seed = int(roll["episode_seed"][0].item())
             sim_states = roll["sim", "state"].numpy().astype(np.float64)
             label_env.task._random = np.random.RandomState(s)
-            labels, cut, replans = label_rollout(label_env, sim_states, episode_seed)
+            if plan_layout is None:
+                labels, cut, replans = label_rollout(label_env, sim_states, episode_seed)
+            else:
+                labels, cut, replans, plans, cpu_s = label_rollout(
+                    label_env, sim_states, episode_seed, plan=(plan_layout["action_stride"], plan_layout["horizon"]))
+                plan_cpu_s += cpu_s
             n = len(labels)
             success = bool(roll["next", "success"][-1].item())
             ep = DaggerEpisode(seed=s, episode_seed=episode_seed, success=success, steps=len(roll), frames=n,
@@ -182,6 +229,8 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
                     "next.success": roll["next", "success"][:n, 0].numpy(),
                     "sim.state": sim_states[:n],
                 }
+                if plan_layout is not None:
+                    columns[PLAN_FEATURE] = plans
                 videos = {IMAGE_PREFIX + c: roll["observation", "image", c][:n].permute(0, 2, 3, 1).numpy()
                           for c in cameras}
                 idx = writer.add_episode(columns, videos, str(roll["language_instruction"][0]))
@@ -199,10 +248,12 @@ def collect_dagger(policy, *, task: str, out: str | Path, episodes: int, seed: i
         meta = {"env": {"task": task, **{k: list(v) if isinstance(v, tuple) else v for k, v in env_kw.items()}},
                 "dagger": {"format": DAGGER_FORMAT, "policy": str(policy), "steps": steps, "bf16": bf16,
                            "noise_seed": noise_seed, "protocol": "full", "max_steps": max_steps,
-                           "beta": 0.0, "seed": seed, "episodes": [asdict(e) for e in done]},
+                           "beta": 0.0, "seed": seed,
+                           "plan": None if plan_layout is None else {"feature": PLAN_FEATURE, **plan_layout},
+                           "episodes": [asdict(e) for e in done]},
                 "episodes": records}
         (root / SIM_META).write_text(json.dumps(meta, indent=2))
-    return DaggerReport(root=str(root), episodes=done, wall_s=time.perf_counter() - t0)
+    return DaggerReport(root=str(root), episodes=done, wall_s=time.perf_counter() - t0, plan_cpu_s=plan_cpu_s)
 
 
 # Re-plans that only re-time or re-route an arm the policy moved along another path or at another

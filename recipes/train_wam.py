@@ -17,6 +17,16 @@ action and state dims, and gets its own feature caches. One ``ConcatFrameSource`
 evaluation stays on its val episodes), and the normalizers are fitted on every training episode.
 ``run.json`` / ``policy.json`` list the extra roots under ``dataset.extra_roots``.
 
+DAgger chunk targets (``data.dagger_targets``): ``"visited"`` (the default) trains every window on
+the per-frame ``action`` labels at its pair times — in a DAgger rollout each the expert's label at
+the state the *policy* reached there; ``"plan"`` takes, in the episodes of datasets recorded with the
+expert's open-loop plan (``collect_dagger(plan=True)``: ``plan.action``), a window's target actions
+from the plan stored at its frame ``t`` (``pact_rl.data.windows``, module docstring), the other
+datasets' (the demonstrations') as before. A dataset whose plans are at another action stride than
+``model.action_stride`` is refused before any cache is built; the action normalizer (when not the
+init's) is fitted on the same targets (``Normalizer.fit_action_targets``). ``run.json`` records which
+datasets had plans (``dataset.dagger_targets``).
+
 Starting from a policy: ``--init POLICY_DIR`` (``model.init``: the ``policy/`` folder of a
 checkpoint of this recipe, or a shipped name) loads its history encoder and flow weights (strict;
 its codec fingerprint, ``HistoryEncoderConfig``, ``FlowConfig`` and action stride must be this
@@ -83,8 +93,17 @@ class DataConfig:
     # more LeRobot datasets whose every episode is training data (e.g. DAgger rounds); same cameras,
     # fps and action dim as root; the held-out episodes stay root's (its split)
     extra_roots: list[str] = field(default_factory=list)
+    # a window's target actions in DAgger rollouts: "visited" (the per-frame labels at its pair times,
+    # each re-planned at the state the policy reached there) | "plan" (the expert's open-loop plan from
+    # the window's frame, in datasets that store it: collect_dagger(plan=True)'s plan.action)
+    dagger_targets: str = "visited"
 
     def __post_init__(self):
+        from pact_rl.data.windows import ACTION_TARGETS
+
+        if self.dagger_targets not in ACTION_TARGETS:
+            raise ValueError(f"data.dagger_targets: expected one of {', '.join(map(repr, ACTION_TARGETS))}, "
+                             f"got {self.dagger_targets!r}")
         if isinstance(self.extra_roots, (str, bytes)) or not isinstance(self.extra_roots, (list, tuple)) \
                 or not all(isinstance(r, str) and r for r in self.extra_roots):
             raise ValueError(f"data.extra_roots: expected a list of dataset directories, got {self.extra_roots!r}")
@@ -248,12 +267,14 @@ def parse_config(argv=None, parser: argparse.ArgumentParser | None = None) -> tu
 class LatentWindowSource:
     """A ``FrameSource`` joining the two caches: per frame ``("observation", "features", cam)``
     (the codec patch grid) and ``("observation", "latents", cam)`` (posterior means), plus the
-    dataset's actions, states and instruction."""
+    dataset's actions, states and instruction — and its expert plans, given ``plan`` (the windows'
+    ``WindowSpec``, for ``data.dagger_targets="plan"``) where the dataset has them."""
 
-    def __init__(self, feature_cache, latent_cache, dataset, episodes=None):
+    def __init__(self, feature_cache, latent_cache, dataset, episodes=None, plan=None):
         from pact_rl.data.cache import CachedFrameSource
 
-        self.features = CachedFrameSource(feature_cache, dataset, episodes, feature_key=("observation", "features"))
+        self.features = CachedFrameSource(feature_cache, dataset, episodes, feature_key=("observation", "features"),
+                                          plan=plan)
         self.latents = CachedFrameSource(latent_cache, dataset, episodes, feature_key=("observation", "latents"))
         self.lengths = self.features.lengths
 
@@ -429,15 +450,20 @@ def load_init(cfg: TrainWAMConfig, encoder, flow, codec, device: str = "cpu") ->
 
 
 def check_resumed_init(cfg: TrainWAMConfig, ckpt: Path) -> dict | None:
-    """On ``--resume``: ``model.init`` and ``data.extra_roots`` must be the ones the run started with
-    (the checkpoint's ``train_config``; other extras would change the data the run resumes in);
-    returns the checkpoint's ``"init"`` record (None for a run without)."""
+    """On ``--resume``: ``model.init``, ``data.extra_roots`` and ``data.dagger_targets`` must be the
+    ones the run started with (the checkpoint's ``train_config``; other extras or targets would
+    change the data the run resumes in); returns the checkpoint's ``"init"`` record (None for a run
+    without)."""
     meta = json.loads((ckpt / "policy" / "policy.json").read_text())
     extras = meta.get("train_config", {}).get("data", {}).get("extra_roots", [])
     now = [training.portable_path(r) for r in cfg.data.extra_roots]
     if extras != now:
         raise ValueError(f"data.extra_roots: the run {ckpt.parent.parent} was started with {extras}; "
                          f"resume it with the same (got {now})")
+    targets = meta.get("train_config", {}).get("data", {}).get("dagger_targets", "visited")
+    if targets != cfg.data.dagger_targets:
+        raise ValueError(f"data.dagger_targets: the run {ckpt.parent.parent} was started with {targets!r}; "
+                         f"resume it with the same (got {cfg.data.dagger_targets!r})")
     started = meta.get("train_config", {}).get("model", {}).get("init")
     if started != init_record_path(cfg.model.init):
         raise ValueError(f"model.init: the run {ckpt.parent.parent} was started with model.init {started!r}; "
@@ -689,7 +715,7 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     from pact_rl.data.lerobot import open_dataset
     from pact_rl.data.normalizers import Normalizer
     from pact_rl.data.split import split_episodes
-    from pact_rl.data.windows import ConcatFrameSource, DecodedFrameSource, WindowSampler, WindowSpec
+    from pact_rl.data.windows import ConcatFrameSource, DecodedFrameSource, WindowSampler, WindowSpec, check_plan
     from pact_rl.modules.codec import codec_fingerprint, load_codec, open_latent_cache
     from pact_rl.modules.flow import FlowMatchingLoss
     from pact_rl.modules.history_config import parse_allocation
@@ -719,6 +745,21 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
     codec.requires_grad_(False).eval()
     fp = codec_fingerprint(codec)
     encoder, flow = make_models(cfg, codec, device)
+    a, b, c = parse_allocation(cfg.model.allocation)
+    spec = WindowSpec(history=a + b + c, stride=stride, horizon=flow.config.horizon)
+    # data.dagger_targets="plan": the datasets' plans must be at this run's stride (before any cache)
+    plan_spec, plan_roots = None, []
+    if cfg.data.dagger_targets == "plan":
+        plan_spec = spec
+        for where, d in (("data.root", ds), *((f"data.extra_roots[{i}]", d) for i, d in enumerate(extra_ds))):
+            if check_plan(d, spec, where) is not None:
+                plan_roots.append(training.portable_path(d.root))
+        if not plan_roots and rank == 0:
+            import warnings
+
+            warnings.warn("data.dagger_targets='plan', but no dataset holds the expert's plans (plan.action, "
+                          "written by collect_dagger(plan=True)): every window takes the per-frame labels",
+                          stacklevel=2)
     resume_ckpt = training.latest_checkpoint(out) if resume else None
     if resume and resume_ckpt is None:
         raise FileNotFoundError(f"--resume: no checkpoint under {training.checkpoint_dir(out)}")
@@ -750,23 +791,25 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
         dist.barrier()
         if rank != 0:
             caches = [open_caches(d) for d in (ds, *extra_ds)]
-    a, b, c = parse_allocation(cfg.model.allocation)
-    spec = WindowSpec(history=a + b + c, stride=stride, horizon=flow.config.horizon)
-    sources = [LatentWindowSource(f, lat, d) for (f, lat), d in zip(caches, (ds, *extra_ds))]
+    sources = [LatentWindowSource(f, lat, d, plan=plan_spec) for (f, lat), d in zip(caches, (ds, *extra_ds))]
     # one source: data.root's episodes keep their ids, each extra root's follow (ConcatFrameSource)
     source = ConcatFrameSource(sources) if extra_ds else sources[0]
     extra_episodes = [e for i in range(1, len(sources)) for e in source.global_episodes(i)]
     train_episodes = [*split.train, *extra_episodes]
     train_sampler = WindowSampler(source, spec, batch_size=cfg.train.batch_size, seed=cfg.train.seed,
-                                  episodes=train_episodes, drop_last=True)
+                                  episodes=train_episodes, drop_last=True, action_targets=cfg.data.dagger_targets)
     val_sampler = WindowSampler(source, spec, batch_size=cfg.eval.batch_size, shuffle=False,
-                                episodes=split.val) if split.val else None
+                                episodes=split.val, action_targets=cfg.data.dagger_targets) if split.val else None
     if init_norms is not None:  # the inputs and targets the init's weights were trained on
         action_norm, latent_norms = init_norms["action"], init_norms["latents"]
         if encoder.config.state_dim:
             encoder.state_normalizer = init_norms["state"]
     else:
-        action_norm = Normalizer(eps=cfg.model.action_eps).fit_from_source(source, "action", train_episodes)
+        action_norm = Normalizer(eps=cfg.model.action_eps)
+        if plan_roots:  # the windows' targets: the plans where stored, the per-frame labels elsewhere
+            action_norm.fit_action_targets(source, train_episodes, spec.horizon)
+        else:
+            action_norm.fit_from_source(source, "action", train_episodes)
         if encoder.config.state_dim:
             encoder.state_normalizer = Normalizer(eps=cfg.model.state_eps).fit_from_source(
                 source, ("observation", "state"), train_episodes)
@@ -781,6 +824,8 @@ def main(cfg: TrainWAMConfig, resume: bool = False, argv=None) -> dict:
         dataset_info["env"] = dataset_env(ds)
     dataset_info["extra_roots"] = [{"root": training.portable_path(d.root), "episodes": d.num_episodes,
                                     "fingerprint": dataset_fingerprint(d), "env": dataset_env(d)} for d in extra_ds]
+    if plan_spec is not None:  # which datasets' windows took the expert's plans as their targets
+        dataset_info["dagger_targets"] = {"mode": "plan", "roots_with_plans": plan_roots}
 
     loss_module = FlowMatchingLoss(flow, cameras=cams if flow.config.variant != "action_only" else None,
                                    lambda_action=cfg.loss.lambda_action, lambda_visual=cfg.loss.lambda_visual,

@@ -51,7 +51,7 @@ import torch
 from tensordict import MemoryMappedTensor, NonTensorData, NonTensorStack, TensorDictBase
 
 from pact_rl.data.lerobot import IMAGE_PREFIX, DatasetFormatError, LeRobotDataset
-from pact_rl.data.windows import LANGUAGE_KEY, check_frames
+from pact_rl.data.windows import LANGUAGE_KEY, WindowSpec, _plan_selection, check_frames
 
 logger = logging.getLogger(__name__)
 
@@ -416,6 +416,9 @@ class CachedFrameSource:
         dataset: the opened ``LeRobotDataset`` (its fingerprint must match the cache's).
         episodes: the episodes to serve (default: all).
         feature_key: where the features go: ``(*feature_key, camera)``.
+        plan: as ``DecodedFrameSource``'s: the windows' ``WindowSpec`` to serve the dataset's expert
+            plans (``pact_rl.data.windows.PLAN_KEY``, where it has them) for
+            ``action_targets="plan"``; ``None`` (default): no plan entries.
 
     Entries per frame: ``(*feature_key, camera)`` [*feature_shape] for each cached camera,
     ``"action"``, every non-video entry under ``"observation"`` (``("observation", "state")``,
@@ -427,7 +430,7 @@ class CachedFrameSource:
 
     def __init__(self, cache: FeatureCache, dataset: LeRobotDataset,
                  episodes: Sequence[int] | None = None,
-                 feature_key: tuple[str, ...] = ("observation", "features")):
+                 feature_key: tuple[str, ...] = ("observation", "features"), plan: WindowSpec | None = None):
         if cache.dataset_fingerprint != dataset_fingerprint(dataset):
             raise ValueError(f"the feature cache {cache.root} was built over another dataset (or an "
                              f"earlier recording of {dataset.root}); rebuild it with "
@@ -437,6 +440,8 @@ class CachedFrameSource:
         if bad:
             raise ValueError(f"episodes {bad} are not in the dataset at {dataset.root}, which has "
                              f"episodes 0..{dataset.num_episodes - 1}")
+        plan_keys = _plan_selection(dataset, plan, "CachedFrameSource")
+        self.has_plan = bool(plan_keys)
         self.cache = cache
         self.feature_key = tuple(feature_key) if isinstance(feature_key, (tuple, list)) else (feature_key,)
         self.lengths = {int(e): int(dataset.episodes[int(e)]["length"]) for e in episodes}
@@ -447,7 +452,7 @@ class CachedFrameSource:
             self._offset[e] = rows
             rows += len(td)
             language += td.get(LANGUAGE_KEY).tolist() if LANGUAGE_KEY in td.keys() else []
-            parts.append(td.select("action", "observation", "index"))
+            parts.append(td.select("action", "observation", "index", *plan_keys))
         frames = torch.cat(parts) if len(parts) > 1 else parts[0]
         self._index = frames.pop("index")          # [M] global frame index of each row
         self._frames = frames                      # [M] action, observation entries

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tensordict.utils import NestedKey
 
-from pact_rl.data.windows import FrameSource, WindowSampler
+from pact_rl.data.windows import PLAN_KEY, FrameSource, WindowSampler
 
 MODES = ("mean_std", "quantile")
 _STATS = {"mean_std": ("mean", "std"), "quantile": ("q01", "q99")}
@@ -92,15 +92,29 @@ class Normalizer:
         return f"Normalizer(mode={self.mode!r}, eps={self.eps}, dim={self.dim})"
 
     # -- fitting
-    def fit(self, x: torch.Tensor) -> Normalizer:
-        """Fit the statistics of ``x`` [..., D] per channel over all leading dims; returns self."""
+    def fit(self, x: torch.Tensor, weights: torch.Tensor | None = None) -> Normalizer:
+        """Fit the statistics of ``x`` [..., D] per channel over all leading dims; returns self.
+
+        ``weights`` (``"mean_std"`` only): one weight >= 0 per row of ``x`` (shape ``x.shape[:-1]``),
+        for the weighted mean and (population) standard deviation."""
         x = torch.as_tensor(x)
         if x.ndim < 1 or x.numel() == 0:
             raise ValueError(f"fit needs a non-empty tensor [..., D], got shape {list(x.shape)}")
         flat = x.detach().reshape(-1, x.shape[-1]).to("cpu", torch.float64).numpy()  # [n, D]
         if not np.isfinite(flat).all():
             raise ValueError("fit data contains NaN or infinite values")
-        if self.mode == "mean_std":
+        if weights is not None:
+            if self.mode != "mean_std":
+                raise ValueError(f"fit: weights are supported in mode 'mean_std' only, this normalizer's "
+                                 f"is {self.mode!r}")
+            w = torch.as_tensor(weights).detach().to("cpu", torch.float64).numpy()
+            if w.shape != tuple(x.shape[:-1]) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+                raise ValueError(f"fit: weights must be finite, >= 0, not all 0, of shape {list(x.shape[:-1])}, "
+                                 f"got shape {list(w.shape)}")
+            w = w.reshape(-1, 1) / w.sum()
+            mean = (w * flat).sum(0)
+            stats = {"mean": mean, "std": np.sqrt((w * (flat - mean) ** 2).sum(0))}
+        elif self.mode == "mean_std":
             stats = {"mean": flat.mean(0), "std": flat.std(0)}
         else:
             q01, q99 = np.quantile(flat, [0.01, 0.99], axis=0)
@@ -119,6 +133,36 @@ class Normalizer:
             raise ValueError(f"episodes {missing} are not served by the source")
         values = [source.gather(e, np.arange(source.lengths[e])).get(key) for e in episodes]
         return self.fit(torch.cat(values))
+
+    def fit_action_targets(self, source: FrameSource, episodes: Sequence[int], horizon: int) -> Normalizer:
+        """Fit on the target actions of windows with ``action_targets="plan"`` (``"mean_std"``; pass
+        the *training* episodes, and a source built with ``plan=spec``): every frame's ``"action"``
+        as :meth:`fit_from_source`, except in episodes whose source serves plans
+        (``pact_rl.data.windows.PLAN_KEY``): there the first ``horizon`` rows of every frame's plan,
+        each weighing ``1 / horizon`` — so every frame weighs the same, and the statistics are
+        those of the windows' targets (a frame's label is a target of ``horizon`` windows; a plan
+        frame's window takes its ``horizon`` targets from its plan). Returns self."""
+        episodes = list(episodes)
+        if not episodes:
+            raise ValueError("fit_action_targets needs at least one episode")
+        missing = [e for e in episodes if e not in source.lengths]
+        if missing:
+            raise ValueError(f"episodes {missing} are not served by the source")
+        values, weights = [], []
+        for e in episodes:
+            td = source.gather(e, np.arange(source.lengths[e]))
+            plan = td.get(PLAN_KEY, None)
+            if plan is None:
+                action = td.get("action")
+                values.append(action.reshape(-1, action.shape[-1]).to(torch.float64))
+                weights.append(torch.ones(len(values[-1]), dtype=torch.float64))
+            else:
+                if plan.ndim != 3 or plan.shape[1] < horizon:
+                    raise ValueError(f"episode {e}: its plans {PLAN_KEY} must be [frames, >= {horizon}, A], "
+                                     f"got {list(plan.shape)}")
+                values.append(plan[:, :horizon].reshape(-1, plan.shape[-1]).to(torch.float64))
+                weights.append(torch.full((len(values[-1]),), 1.0 / horizon, dtype=torch.float64))
+        return self.fit(torch.cat(values), torch.cat(weights))
 
     def fit_from_windows(self, sampler: WindowSampler, key: NestedKey) -> Normalizer:
         """Fit on entry ``key`` of every frame of the sampler's episodes (build the sampler with

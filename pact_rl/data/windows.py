@@ -17,6 +17,20 @@ A training loss either masks those pairs or learns the hold (``loss.mask_padding
 ``recipes/train_wam.py``). Episodes of length 0 have no window and are reported, never dropped
 silently.
 
+DAgger targets (``action_targets="plan"``, ``data.dagger_targets`` of ``recipes/train_wam.py``). A
+DAgger rollout's ``action`` at frame ``u`` is the expert's label at the state the *policy* reached
+there, so the default targets of a window at ``t`` (``"visited"``) are one label per pair, each
+re-planned from another state of the policy's path. Rollouts written with the expert's own plan
+(``collect_dagger(plan=True)``: the LeRobot feature :data:`PLAN_FEATURE`, ``[H_p, A]`` per frame, at
+the policy stride recorded with it, :func:`plan_layout`) give instead, with ``"plan"``, the target
+actions of the windows of their episodes from the plan stored at frame ``t``: pair ``j``'s
+``a_{t+S(j+1)-1}`` is row ``j`` of it, the command the expert would have given then had it acted
+from frame ``t``'s state on (its open-loop chunk). The plan's stride must be the windows' (and its
+``H_p >= H``; :func:`check_plan` refuses others). Everything else of such a window — its history,
+its target observations, ``action_is_pad`` (past the episode's end the plan's rows are kept: they
+are still the expert's plan) — is as with ``"visited"``, and episodes without the plan (e.g.
+demonstrations, whose labels are the expert's own commands already) keep their per-frame targets.
+
 Data comes from a ``FrameSource`` (per-frame entries of one episode at given frames).
 ``DecodedFrameSource`` decodes a LeRobot dataset's videos; a memory-mapped feature cache
 implements the same protocol elsewhere; ``ConcatFrameSource`` serves several sources (e.g.
@@ -37,6 +51,11 @@ import torch
 from tensordict import NonTensorStack, TensorDict, TensorDictBase
 
 LANGUAGE_KEY = "language_instruction"
+# the expert's open-loop plan from each frame of a DAgger rollout (``collect_dagger(plan=True)``):
+# the LeRobot feature [H_p, A] (its "info": {"action_stride", "horizon"}) and its TensorDict key
+PLAN_FEATURE = "plan.action"
+PLAN_KEY = ("plan", "action")
+ACTION_TARGETS = ("visited", "plan")  # where a window's target actions come from (module docstring)
 
 
 # --------------------------------------------------------------------------------- spec
@@ -125,6 +144,53 @@ def window_index(lengths: Sequence[int] | Mapping[int, int], spec: WindowSpec | 
                        skipped_episodes=skipped)
 
 
+# --------------------------------------------------------------------------------- plans
+def plan_layout(dataset) -> dict | None:
+    """``{"action_stride": S, "horizon": H_p}`` of a dataset's :data:`PLAN_FEATURE` (an opened
+    ``LeRobotDataset``), ``None`` when it has none; ``DatasetFormatError`` for a malformed one."""
+    from pact_rl.data.lerobot import DatasetFormatError
+
+    feature = dataset.features.get(PLAN_FEATURE)
+    if feature is None:
+        return None
+    shape = list(feature.get("shape") or [])
+    stride = (feature.get("info") or {}).get("action_stride")
+    if len(shape) != 2 or isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise DatasetFormatError(f"{dataset.root}: feature {PLAN_FEATURE!r} must have shape [horizon, action dim] "
+                                 f"and info.action_stride >= 1, got shape {shape}, info {feature.get('info')!r}")
+    return {"action_stride": int(stride), "horizon": int(shape[0])}
+
+
+def check_plan(dataset, spec: WindowSpec, where: str | None = None) -> dict | None:
+    """:func:`plan_layout` of ``dataset`` after checking that windows of ``spec`` can take their target
+    actions from it: the plan's ``action_stride`` is ``spec.stride`` (the policy stride its rows are
+    spaced by) and its horizon at least ``spec.horizon``; otherwise ``ValueError`` naming both
+    (``where``: how the caller names the dataset). ``None`` for a dataset without a plan."""
+    layout = plan_layout(dataset)
+    if layout is None:
+        return None
+    where = f"{where}: " if where else ""
+    if layout["action_stride"] != spec.stride:
+        raise ValueError(f"{where}the expert's plans in {dataset.root} ({PLAN_FEATURE}) are at action stride "
+                         f"{layout['action_stride']} (that of the policy whose rollouts they label), the training "
+                         f"windows' stride (model.action_stride) is {spec.stride}: train at action stride "
+                         f"{layout['action_stride']}, or take the per-frame labels (dagger targets 'visited')")
+    if layout["horizon"] < spec.horizon:
+        raise ValueError(f"{where}the expert's plans in {dataset.root} ({PLAN_FEATURE}) hold {layout['horizon']} "
+                         f"commands per frame, the training windows need {spec.horizon} (their horizon)")
+    return layout
+
+
+def _plan_selection(dataset, plan: WindowSpec | None, where: str) -> list[str]:
+    """The keys a source serving ``dataset`` selects for the plans: ``["plan"]`` when ``plan`` is a
+    spec and the dataset has a plan (checked against it, :func:`check_plan`), else none."""
+    if plan is None:
+        return []
+    if not isinstance(plan, WindowSpec):
+        raise TypeError(f"{where}: plan must be the WindowSpec of the windows or None, got {type(plan).__name__}")
+    return [PLAN_KEY[0]] if check_plan(dataset, plan) is not None else []
+
+
 # --------------------------------------------------------------------------------- sources
 @runtime_checkable
 class FrameSource(Protocol):
@@ -168,13 +234,17 @@ class DecodedFrameSource:
         cache_size: most decoded episodes kept in memory (``>= 1``).
         decode_video: decode the videos; without, the entries hold no images (cheap, e.g. for
             fitting an action normalizer).
+        plan: the ``WindowSpec`` of the windows that take their target actions from the
+            dataset's expert plans (``action_targets="plan"``): where the dataset has them
+            (:data:`PLAN_FEATURE`, checked by :func:`check_plan`) the entries include
+            :data:`PLAN_KEY` [H_p, A] per frame. ``None`` (default): no plan entries.
 
     Entries: ``"action"``, everything under ``"observation"`` (``("observation", "state")``,
     ``("observation", "image", cam)`` uint8 [3, H, W] per frame) and ``"language_instruction"``.
     """
 
     def __init__(self, dataset, episodes: Sequence[int] | None = None, *, cache_size: int = 4,
-                 decode_video: bool = True):
+                 decode_video: bool = True, plan: WindowSpec | None = None):
         if isinstance(cache_size, bool) or not isinstance(cache_size, int) or cache_size < 1:
             raise ValueError(f"cache_size must be an int >= 1, got {cache_size!r}")
         episodes = range(dataset.num_episodes) if episodes is None else episodes
@@ -186,6 +256,8 @@ class DecodedFrameSource:
         self.lengths = {int(e): int(dataset.episodes[int(e)]["length"]) for e in episodes}
         self.cache_size = cache_size
         self.decode_video = decode_video
+        self._plan_keys = _plan_selection(dataset, plan, "DecodedFrameSource")
+        self.has_plan = bool(self._plan_keys)
         self._cache: OrderedDict[int, TensorDictBase] = OrderedDict()
 
     def _episode(self, episode: int) -> TensorDictBase:
@@ -193,7 +265,8 @@ class DecodedFrameSource:
             self._cache.move_to_end(episode)
             return self._cache[episode]
         td = self.dataset.episode(episode, decode_video=self.decode_video)
-        td = td.select("action", "observation", *([LANGUAGE_KEY] if LANGUAGE_KEY in td.keys() else []))
+        td = td.select("action", "observation", *self._plan_keys,
+                       *([LANGUAGE_KEY] if LANGUAGE_KEY in td.keys() else []))
         self._cache[episode] = td
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
@@ -295,7 +368,12 @@ class WindowSampler:
     * ``"action_is_pad"`` bool [B, H]: true where the pair lies past the episode's end (its
       targets repeat the last frame and action);
     * ``"episode"`` int64 [B], ``"frame"`` int64 [B] (the current frame ``t``), and
-      ``"language_instruction"`` [B] (at frame ``t``) when the source provides it.
+      ``"language_instruction"`` [B] (at frame ``t``) when the source provides it;
+    * with ``action_targets="plan"`` only: ``"action_from_plan"`` bool [B], true where the window's
+      target actions are the expert's plan stored at frame ``t`` (module docstring).
+
+    Entries of the source under ``"plan"`` (:data:`PLAN_KEY`) never appear in the history; with
+    ``"visited"`` they are ignored, so a batch is the same whether the source serves them or not.
 
     Order: with ``shuffle``, epoch ``k`` (the ``k``-th ``iter()`` call, counting from 0, or the
     value given to ``set_epoch``) visits the windows in the order of
@@ -310,15 +388,21 @@ class WindowSampler:
         shuffle: shuffle the windows each epoch.
         drop_last: drop the last batch when it is smaller than ``batch_size``.
         episodes: restrict to these episodes of the source (e.g. one split's); default all.
+        action_targets: ``"visited"`` (default: pair ``j``'s action is the per-frame ``"action"``
+            at frame ``t+S(j+1)-1``) or ``"plan"`` (in episodes whose source serves
+            :data:`PLAN_KEY` — build the sources with ``plan=spec`` — the first ``H`` rows of the
+            plan at frame ``t``; elsewhere as ``"visited"``).
     """
 
     def __init__(self, source: FrameSource, spec: WindowSpec, *, batch_size: int, seed: int = 0,
                  shuffle: bool = True, drop_last: bool = False,
-                 episodes: Sequence[int] | None = None):
+                 episodes: Sequence[int] | None = None, action_targets: str = "visited"):
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+        if action_targets not in ACTION_TARGETS:
+            raise ValueError(f"action_targets must be one of {list(ACTION_TARGETS)}, got {action_targets!r}")
         if not isinstance(source, FrameSource):
             raise TypeError(f"source must be a FrameSource (a 'lengths' dict and a 'gather' method), "
                             f"got {type(source).__name__}")
@@ -330,6 +414,7 @@ class WindowSampler:
         self.source, self.spec = source, spec
         self.batch_size, self.seed, self.shuffle, self.drop_last = batch_size, int(seed), shuffle, drop_last
         self.episodes = episodes
+        self.action_targets = action_targets
         self.index = window_index({e: source.lengths[e] for e in episodes}, spec)
         if len(self.index) == 0:
             raise ValueError(f"no window in episodes {episodes}: they have no frames (lengths "
@@ -367,7 +452,7 @@ class WindowSampler:
         # one gather per episode of every frame its windows need; rows[b, j] = row of the
         # concatenated gathers holding (episode[b], frame j)
         needed = np.concatenate([hist_frames, t[:, None], target_frames, action_frames], 1)  # [B, N+1+2H]
-        parts, languages, rows, offset = [], [], np.empty_like(needed), 0
+        parts, plans, languages, rows, offset = [], [], [], np.empty_like(needed), 0
         for e in np.unique(episode):
             mask = episode == e
             frames, inverse = np.unique(needed[mask], return_inverse=True)
@@ -375,6 +460,11 @@ class WindowSampler:
             if LANGUAGE_KEY in td.keys():
                 languages.append(td.get(LANGUAGE_KEY).tolist())
                 td = td.exclude(LANGUAGE_KEY)
+            plan = None
+            if PLAN_KEY[0] in td.keys():  # the plans are per window (at t), never history entries
+                plan = td.get(PLAN_KEY, None)
+                td = td.exclude(PLAN_KEY[0])
+            plans.append(plan)
             parts.append(td)
             rows[mask] = offset + inverse.reshape(int(mask.sum()), -1)
             offset += len(frames)
@@ -390,6 +480,9 @@ class WindowSampler:
         current = rows[:, n_hist]                                   # [B]
         obs_rows, act_rows = rows[:, n_hist + 1:n_hist + 1 + h], rows[:, n_hist + 1 + h:]
         actions = frames_td.get("action")[act_rows]                 # [B, H, A]
+        from_plan = None
+        if self.action_targets == "plan":
+            actions, from_plan = self._plan_actions(actions, plans, parts, current, episode)
         history.set("frame", torch.from_numpy(hist_frames))
         history.set("pad", torch.from_numpy(pad))
         target = (frames_td.select("observation")[obs_rows]           # [B, H]: O_{t+S(j+1)}
@@ -401,7 +494,32 @@ class WindowSampler:
                             "action_is_pad": torch.from_numpy(is_pad),
                             "episode": torch.from_numpy(episode.copy()),
                             "frame": torch.from_numpy(t.copy())}, batch_size=[len(pairs)])
+        if from_plan is not None:
+            batch.set("action_from_plan", from_plan)
         if languages:
             flat = [s for part in languages for s in part]
             batch.set(LANGUAGE_KEY, NonTensorStack.from_list([flat[r] for r in current.tolist()]))
         return batch
+
+    def _plan_actions(self, actions: torch.Tensor, plans: list, parts: list, current: torch.Tensor,
+                      episode: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(actions, from_plan)``: the windows' target actions [B, H, A] with those of windows whose
+        episode served plans replaced by the first ``H`` rows of the plan at their frame ``t``
+        (``current``: each window's row of the concatenated gathers); ``from_plan`` bool [B]."""
+        h, a = actions.shape[1], actions.shape[2]
+        if all(p is None for p in plans):
+            return actions, torch.zeros(len(actions), dtype=torch.bool)
+        rows, has = [], []
+        for e, plan, td in zip(np.unique(episode), plans, parts):
+            n = td.batch_size[0]
+            if plan is None:
+                rows.append(torch.zeros(n, h, a, dtype=actions.dtype))
+                has.append(torch.zeros(n, dtype=torch.bool))
+                continue
+            if plan.ndim != 3 or plan.shape[1] < h or plan.shape[2] != a:
+                raise ValueError(f"episode {int(e)}: its plans {PLAN_KEY} must be [frames, >= {h}, {a}] "
+                                 f"(horizon {h}, action dim {a}), got {list(plan.shape)}")
+            rows.append(plan[:, :h].to(actions.dtype))
+            has.append(torch.ones(n, dtype=torch.bool))
+        from_plan = torch.cat(has)[current]                                      # [B]
+        return torch.where(from_plan[:, None, None], torch.cat(rows)[current], actions), from_plan

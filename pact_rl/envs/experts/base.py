@@ -18,6 +18,10 @@ task's expert that can re-plan returns a new plan from the current state there (
 phases, their nominal times kept where they can still be met, shifted where not); the label is the
 plan's target at the next control step through IK from the current joints, exactly as ``act``.
 On the expert's own trajectory nothing triggers, so the labels are its actions bit for bit.
+``planned_commands(t, n)`` gives, after ``relabel(t)``, the plan's next ``n`` commands from that
+state open loop (IK chained from the current joints, the simulator untouched): the coherent chunk
+the expert itself would command from there, where the labels of the states a policy visits next
+each come from the plan in force there (after later re-plans, another one).
 Quaternion helpers below express orientations as world-frame rotations applied to the start pose.
 """
 
@@ -173,6 +177,37 @@ class ScriptedExpert(abc.ABC):
             a = ee[side * 8: side * 8 + 8]
             out[side * 7: side * 7 + 6] = self.task._ik.solve(qpos, name, a[:3], a[3:7])
             out[side * 7 + 6] = a[7]
+        return out
+
+    def planned_commands(self, t: int, n: int) -> np.ndarray:
+        """The current plan's next ``n`` commands from the env's state at control step ``t``,
+        open loop and without stepping the env: ``[n, d_a]``, row ``k`` the command ``a_{t+k}``.
+
+        Row ``k`` is the plan's target at step ``t+1+k`` (as ``relabel(t)`` / ``act`` emit
+        ``target(t+1)`` at step ``t``); in joint mode through the env's IK, chained: row 0 from the
+        current joints — bit for bit the command ``relabel(t)`` just returned — and row ``k`` from
+        row ``k-1``'s solution (the joints the commands would take the arms to). The simulator is
+        not touched (the IK runs on its own scratch data) and the plan is not changed: call it
+        after ``relabel(t)``, whose re-plan (if any) it follows; later re-plans it cannot know.
+        On the expert's own trajectory the rows equal its future commands to the IK's tolerance,
+        not bit for bit (those are solved from the joints the simulator actually reached)."""
+        if self._plan is None:
+            raise RuntimeError("planned_commands: call reset() (or relabel/act) first")
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"planned_commands: n must be an int >= 1, got {n!r}")
+        ee = np.stack([self.target(t + 1 + k) for k in range(n)])
+        if self.task.action_mode == "ee":
+            return ee
+        ik = self.task._ik
+        qpos = self.env.physics.data.qpos.copy()
+        out = np.empty((n, C.JOINT_ACTION_DIM))
+        for k in range(n):
+            for side, name in enumerate(C.SIDES):  # both arms from the same joints, as ee_to_joint
+                a = ee[k, side * 8: side * 8 + 8]
+                out[k, side * 7: side * 7 + 6] = ik.solve(qpos, name, a[:3], a[3:7])
+                out[k, side * 7 + 6] = a[7]
+            for side, name in enumerate(C.SIDES):  # the next step's IK starts where this one ended
+                qpos[ik._qadr[name]] = out[k, side * 7: side * 7 + 6]
         return out
 
     @property
