@@ -44,7 +44,9 @@ __all__ = ["TERMINATIONS", "PR_ONLY_FIELDS", "percentiles", "summarize", "all_re
 
 TERMINATIONS = ("success", "timeout", "retry_exhausted", "exception", "diverged")
 # EvalConfig fields that mean something only under Proposal Review: left out of the record otherwise
-PR_ONLY_FIELDS = ("reviewer", "reviewer_options", "inputs", "max_resamples", "deadline_s", "privileged", "preflight")
+PR_ONLY_FIELDS = ("reviewer", "reviewer_options", "inputs", "max_resamples", "deadline_s", "privileged", "preflight",
+                  "on_exhausted", "hold_steps")
+FALLBACKS = ("best", "hold")  # what an exhausted budget may execute instead of aborting (on_exhausted)
 _PACKAGE_PARENT = Path(__file__).resolve().parents[1]  # the checkout, or site-packages when installed
 
 
@@ -65,7 +67,8 @@ def summarize(episodes: list[dict], *, loop_faults: int = 0) -> dict:
     decisions = [d for e in episodes for d in e["decisions"]]
     attempts = [a for d in decisions for a in d.get("attempts", [])]
     terms = collections.Counter(e["termination"] for e in episodes)
-    approved = [d["k"] for d in decisions if d["k"] > 0]
+    approved = [d["k"] for d in decisions if d["k"] > 0 and d.get("fallback") is None]  # fallbacks are not approvals
+    fallbacks = collections.Counter(d.get("fallback") for d in decisions)
     reviewed = [a["review_latency_s"] for a in attempts if any(s is not None for s in a["statuses"].values())
                 or a["review_latency_s"] > 0]
     lo, hi = wilson_interval(successes, n)
@@ -82,6 +85,8 @@ def summarize(episodes: list[dict], *, loop_faults: int = 0) -> dict:
         "decisions": len(decisions),
         "mean_approved_horizon": float(np.mean(approved)) if approved else None,
         "proposals_per_decision": float(np.mean([d["proposals"] for d in decisions])) if decisions else None,
+        "fallbacks": {k: fallbacks.get(k, 0) for k in FALLBACKS},
+        "episodes_with_fallback": sum(any(d.get("fallback") for d in e["decisions"]) for e in episodes),
         "mean_steps": float(np.mean([e["steps"] for e in episodes])) if n else None,
         "latency_s": {
             "proposal": percentiles(a["proposal_latency_s"] for a in attempts),

@@ -57,13 +57,16 @@ fills in the steps it did not need) and shows the episodes done and the running 
                    "terminations": {"success", "timeout", "retry_exhausted", "exception",
                                     "diverged"},
                    "retry_exhausted", "exception_terminations", "technical_faults", "loop_faults",
-                   "decisions", "mean_approved_horizon" (mean k over decisions with k > 0),
-                   "proposals_per_decision", "mean_steps",
+                   "decisions", "mean_approved_horizon" (mean k over approved decisions, k > 0
+                   and no fallback), "proposals_per_decision",
+                   "fallbacks": {"best", "hold"} (decisions whose budget ran out and that executed
+                   a fallback: on_exhausted), "episodes_with_fallback", "mean_steps",
                    "latency_s": {"proposal": {"n", "mean", "p50", "p90", "p99"}, "review": {...},
                                  "decision": {...}}},
      "episodes": [{"index", "seed", "episode_seed", "instruction", "success", "steps",
                    "max_stage", "sum_reward", "max_reward", "aborted", "diverged", "exception",
-                   "termination", "recording", "decisions": [Decision.to_json(), ...]}, ...],
+                   "termination", "fallbacks": {"best", "hold"}, "recording",
+                   "decisions": [Decision.to_json(), ...]}, ...],
      # LeRobot's evaluation summary (pact_rl.collectors.eval_info), beside ours:
      "per_episode": [{"episode_ix", "sum_reward", "max_reward", "success", "seed"}, ...],
      "aggregated": {"avg_sum_reward", "avg_max_reward", "pc_success", "n_episodes", "n_success",
@@ -94,11 +97,11 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import step_mdp
 
-from pact_rl.collectors.eval_info import (TERMINATIONS, all_reviews_faulted, checkpoint_record, config_record,
-                                          lerobot_summary, percentiles, precision_record, provenance,
+from pact_rl.collectors.eval_info import (FALLBACKS, TERMINATIONS, all_reviews_faulted, checkpoint_record,
+                                          config_record, lerobot_summary, percentiles, precision_record, provenance,
                                           reviewer_record, summarize, trained_task, write_json_atomic)
 from pact_rl.collectors.execution import make_batched_env, make_executor
-from pact_rl.collectors.planner import PROTOCOLS
+from pact_rl.collectors.planner import CHECKPOINTS, ON_EXHAUSTED, PROTOCOLS
 from pact_rl.collectors.proposers import PROPOSERS, check_proposer_options, make_proposer
 from pact_rl.collectors.review import PreflightError, preflight_reviewer
 from pact_rl.envs.base import ACTION_MODES, CAMERAS, INSTRUCTION_SETS, VARIANTS, check_choice
@@ -192,6 +195,12 @@ class EvalConfig:
     against the signature of the factory they go to (:mod:`pact_rl.options`: ``"bf16": "no"`` becomes
     ``False``, an unknown key is refused naming the close matches) and kept parsed.
 
+    ``on_exhausted`` (PR): what a decision does when ``1 + max_resamples`` proposals went
+    unapproved — ``"abort"`` (default, the paper's rule: the episode ends, ``"retry_exhausted"``),
+    ``"best"`` (execute the proposal whose first non-approved checkpoint is latest, up to it; none
+    with an A at h = 4: hold) or ``"hold"`` (repeat the last executed command for ``hold_steps``
+    policy steps, 4 by default, and re-plan); see :class:`~pact_rl.collectors.planner.ProposalReviewPlanner`.
+
     ``overwrite``: replace the results of an earlier run in ``out`` (default: refuse, before any
     work, when ``<out>/eval_info.json`` exists). ``preflight`` (PR): send the reviewer one request
     before the first episode and stop with :class:`PreflightError` when it fails. ``allow_task_mismatch``:
@@ -219,6 +228,8 @@ class EvalConfig:
     inputs: str = "previews"
     max_resamples: int = 3
     deadline_s: float = 30.0
+    on_exhausted: str = "abort"
+    hold_steps: int = 4
     privileged: bool | None = None
     progress: bool = True
     overwrite: bool = False
@@ -249,6 +260,9 @@ class EvalConfig:
         if isinstance(self.deadline_s, bool) or not isinstance(self.deadline_s, (int, float)) \
                 or not self.deadline_s > 0:
             raise ValueError(f"deadline_s: expected a positive number of seconds, got {self.deadline_s!r}")
+        check_choice("on_exhausted", self.on_exhausted, ON_EXHAUSTED)
+        if isinstance(self.hold_steps, bool) or self.hold_steps not in CHECKPOINTS:
+            raise ValueError(f"hold_steps: expected one of {list(CHECKPOINTS)} (policy steps), got {self.hold_steps!r}")
         if self.reviewer == "none":
             self.reviewer = None
         if self.protocol == "pr" and self.reviewer is None:
@@ -389,11 +403,13 @@ class _Episode:
             termination = "diverged"
         else:
             termination = "timeout" if truncated else "diverged"
+        fallbacks = collections.Counter(d.get("fallback") for d in self.decisions)
         return dict(index=self.index, seed=self.seed, episode_seed=self.episode_seed,
                     instruction=self.instruction, success=bool(success) and exception is None,
                     steps=self.steps, max_stage=self.max_stage, sum_reward=self.sum_reward,
                     max_reward=self.max_reward, aborted=bool(aborted),
                     diverged=bool(diverged), exception=exception, termination=termination,
+                    fallbacks={k: fallbacks.get(k, 0) for k in FALLBACKS},
                     recording=self.recording, decisions=self.decisions)
 
 
@@ -453,7 +469,8 @@ def evaluate(config: EvalConfig | None = None, /, **kwargs) -> dict:
     ``seed``, ``workers``, ``out``, ``record`` (one rerun ``.rrd`` per episode under
     ``<out>/recordings/``), ``max_steps``, env options (``variant``, ``cameras``, ``image_size``,
     ``action_mode``, ``instructions``), PR options (``inputs``, ``max_resamples``,
-    ``deadline_s``, ``privileged``, ``preflight``), ``progress`` (a tqdm bar), ``overwrite`` and
+    ``deadline_s``, ``on_exhausted``, ``hold_steps``, ``privileged``, ``preflight``), ``progress``
+    (a tqdm bar), ``overwrite`` and
     ``allow_task_mismatch`` (the module docstring's *At the door*).
 
     Examples:
@@ -503,7 +520,9 @@ def _run(cfg: EvalConfig, proposer, reviewer, privileged: bool, record: dict | N
                 instructions=cfg.instructions) if privileged else None
     executor = make_executor(proposer, cfg.protocol, action_dim=action_dim, reviewer=reviewer,
                              cameras=cfg.cameras, inputs=cfg.inputs, max_resamples=cfg.max_resamples,
-                             deadline_s=cfg.deadline_s, privileged=priv, keep_previews=cfg.record)
+                             deadline_s=cfg.deadline_s, privileged=priv, keep_previews=cfg.record,
+                             **(dict(on_exhausted=cfg.on_exhausted, hold_steps=cfg.hold_steps)
+                                if cfg.protocol == "pr" else {}))
     planner = executor.actor
     seeds = episode_seeds(cfg.seed, cfg.episodes)
     n_workers = min(cfg.workers, cfg.episodes)

@@ -9,7 +9,8 @@ into one action per env step:
   :class:`~pact_rl.collectors.planner.ProposalReviewPlanner` — propose, review, execute the first
   ``k`` approved actions, replan; after ``1 + max_resamples`` unapproved proposals the planner
   raises ``abort`` and :class:`AbortOnFlag` ends the episode as a failure without executing
-  anything.
+  anything (``on_exhausted="abort"``, the default; ``"best"`` / ``"hold"`` execute a fallback
+  prefix instead and replan after it).
 
 The policy's time step. A proposer with ``action_stride`` S (env steps per policy step, read from
 its checkpoint: ``PactWAMPolicy.action_stride``) proposes 16 commands S env steps apart; the
@@ -119,7 +120,8 @@ class ApprovedPrefixActorWrapper(MultiStepActorWrapper):
 def make_executor(proposer, protocol: str, *, action_dim: int, reviewer=None, cameras=("top",),
                   inputs: str = "previews", max_resamples: int = 3, deadline_s: float = 30.0,
                   privileged: dict | None = None, keep_previews: bool = False,
-                  log_size: int = 4096, action_stride: int | None = None):
+                  log_size: int = 4096, action_stride: int | None = None, on_exhausted: str = "abort",
+                  hold_steps: int = 4):
     """The TorchRL actor that executes ``proposer`` under ``protocol``.
 
     Args:
@@ -128,8 +130,10 @@ def make_executor(proposer, protocol: str, *, action_dim: int, reviewer=None, ca
         action_dim: ``d_a`` (the env's action size; 14 joint, 16 ee).
         reviewer: a :class:`~pact_rl.collectors.review.Reviewer`; required for ``"pr"``, must be
             ``None`` otherwise.
-        cameras, inputs, max_resamples, deadline_s, privileged: see
-            :class:`~pact_rl.collectors.planner.ProposalReviewPlanner` (``"pr"`` only).
+        cameras, inputs, max_resamples, deadline_s, privileged, on_exhausted, hold_steps: see
+            :class:`~pact_rl.collectors.planner.ProposalReviewPlanner` (``"pr"`` only;
+            ``on_exhausted`` ``"best"`` / ``"hold"`` execute a fallback where ``"abort"``, the
+            default, ends the episode).
         keep_previews: keep each proposal's chunk and checkpoint previews in the log (recording).
         log_size: decisions kept in the planner's log.
         action_stride: env steps per policy step; default the proposer's own ``action_stride``
@@ -158,7 +162,8 @@ def make_executor(proposer, protocol: str, *, action_dim: int, reviewer=None, ca
                                         inputs=inputs, max_resamples=max_resamples,
                                         deadline_s=deadline_s, privileged=privileged,
                                         keep_previews=keep_previews, log_size=log_size,
-                                        action_stride=stride)
+                                        action_stride=stride, on_exhausted=on_exhausted,
+                                        hold_steps=hold_steps)
         return ApprovedPrefixActorWrapper(planner, HORIZON * stride, chunk_keys=list(CHUNK_KEYS),
                                           action_keys=list(ACTION_KEYS), action_stride=stride)
     if reviewer is not None:

@@ -7,6 +7,19 @@ approves its first k actions; k = 0 — a valid veto, or a technical fault that 
 again on the same observation, with ``ATTEMPT_KEY`` incremented), at most ``max_resamples`` (3)
 times; the 4th unapproved proposal aborts the episode (``abort`` = True, k = 0).
 
+*What an exhausted budget does* (``on_exhausted``). ``"abort"`` (default, the paper's rule): the
+4th unapproved proposal ends the episode as above. ``"best"``: the decision executes the proposal
+whose first non-approved checkpoint is latest, up to it — its longest run of A statuses from
+h = 4, ignoring the blocked checkpoints that later reviews named (those are what made k = 0); ties
+go to the earliest proposal; where no proposal has an A at h = 4 it falls back to ``"hold"``.
+``"hold"``: the robot keeps still — the last executed command repeated for ``hold_steps`` policy
+steps (default 4: the shortest prefix PR ever executes, so a hold re-plans as soon as the
+shortest approval would; 16 holds a whole chunk) — and re-plans. The decision records
+``fallback`` (``"best"`` | ``"hold"``, ``None`` otherwise; ``fallback_attempt``: the index of the
+executed proposal for ``"best"``) and its ``k`` is what it executes; ``aborted`` stays False. A
+fallback only replaces the end by vetoes: when the budget's last proposal faulted the episode
+still ends with the fault (``"exception"``), whatever ``on_exhausted`` says.
+
 *What the robot does on a technical fault.* Nothing is executed for a proposal whose review faulted
 (or whose proposer raised): the fault counts as an unapproved proposal and the planner resamples;
 when the budget is spent the episode ends as a failure. The decision records the fault; the
@@ -44,10 +57,22 @@ from pact_rl.collectors.controller import CHECKPOINTS, PROTOCOL_HORIZON, PROTOCO
 from pact_rl.collectors.proposers import ATTEMPT_KEY, CHUNK_KEY, HORIZON, forecast_key
 from pact_rl.envs.commands import ENV_CHUNK_KEY, LAST_COMMAND_KEY, expand_commands
 
-__all__ = ["PROTOCOLS", "PROTOCOL_HORIZON", "CHUNK_KEYS", "ENV_CHUNK_KEY", "STATUS_CODES", "Attempt", "Decision",
-           "DecisionLog", "FixedHorizonPlanner", "ProposalReviewPlanner"]
+__all__ = ["PROTOCOLS", "PROTOCOL_HORIZON", "CHUNK_KEYS", "ENV_CHUNK_KEY", "STATUS_CODES", "ON_EXHAUSTED", "Attempt",
+           "Decision", "DecisionLog", "FixedHorizonPlanner", "ProposalReviewPlanner", "best_prefix"]
 
 STATUS_CODES = {None: 0, "A": 1, "R": 2, "U": 3}
+ON_EXHAUSTED = ("abort", "best", "hold")  # what a decision does when its resampling budget is spent
+
+
+def best_prefix(statuses: dict) -> int:
+    """The longest run of approved checkpoints from h = 4 (``{h: "A" | "R" | "U" | None}``): the
+    prefix before the first R/U/no answer, blocked checkpoints ignored (``on_exhausted="best"``)."""
+    k = 0
+    for h in CHECKPOINTS:
+        if statuses.get(h) != "A":
+            break
+        k = h
+    return k
 
 # ENV_CHUNK_KEY (pact_rl.envs.commands): the env-rate commands the executor caches and emits one per
 # env step as "action" (the proposer's 16 policy-rate commands stay under CHUNK_KEY)
@@ -92,6 +117,8 @@ class Decision:
     k: int
     aborted: bool
     attempts: list[Attempt] = field(default_factory=list)
+    fallback: str | None = None  # "best" | "hold" where an exhausted budget executed a fallback (on_exhausted)
+    fallback_attempt: int | None = None  # "best": the index in attempts of the proposal executed
 
     @property
     def proposals(self) -> int:
@@ -116,7 +143,8 @@ class Decision:
 
     def to_json(self, *, attempts: bool = True) -> dict:
         """JSON-ready summary (checkpoint keys as strings; no arrays)."""
-        out = dict(id=self.id, step=self.step, k=self.k, aborted=self.aborted,
+        out = dict(id=self.id, step=self.step, k=self.k, aborted=self.aborted, fallback=self.fallback,
+                   fallback_attempt=self.fallback_attempt,
                    proposals=self.proposals, retries=self.retries, faults=self.faults,
                    exception=self.exception,
                    statuses={str(h): s for h, s in self.statuses.items()},
@@ -426,6 +454,9 @@ class ProposalReviewPlanner(_PlannerBase):
         log_size: decisions kept in the log.
         action_stride: env steps per policy step (default: the proposer's ``action_stride``, 1 if
             it has none); k is counted in policy steps.
+        on_exhausted: ``"abort"`` (default) | ``"best"`` | ``"hold"``: what the decision does after
+            ``1 + max_resamples`` unapproved proposals (module docstring).
+        hold_steps: policy steps a ``"hold"`` keeps the last executed command (4, 8, 12 or 16).
 
     Contract: in the proposer's in_keys, ``"language_instruction"``, ``("observation", "image",
     cam)`` uint8 ``[B, 3, H, W]`` (a history ``[B, N, 3, H, W]``: the last frame); writes
@@ -441,7 +472,7 @@ class ProposalReviewPlanner(_PlannerBase):
     def __init__(self, proposer, reviewer, *, action_dim: int, cameras=("top",),
                  inputs: str = "previews", max_resamples: int = 3, deadline_s: float = 30.0,
                  privileged: dict | None = None, keep_previews: bool = False, log_size: int = 4096,
-                 action_stride: int | None = None):
+                 action_stride: int | None = None, on_exhausted: str = "abort", hold_steps: int = 4):
         from pact_rl.collectors.review import INPUT_CONDITIONS, Reviewer
 
         super().__init__(proposer, action_dim=action_dim, cameras=cameras,
@@ -464,6 +495,14 @@ class ProposalReviewPlanner(_PlannerBase):
                                  f"{privileged!r}")
             self.in_keys = list(dict.fromkeys([*self.in_keys, "episode_seed", ("sim", "state"),
                                                ("sim", "step")]))
+        if on_exhausted not in ON_EXHAUSTED:
+            raise ValueError(f"on_exhausted: expected one of {list(ON_EXHAUSTED)}, got {on_exhausted!r}")
+        if isinstance(hold_steps, bool) or hold_steps not in CHECKPOINTS:
+            raise ValueError(f"hold_steps: expected one of {list(CHECKPOINTS)} (policy steps), got {hold_steps!r}")
+        if on_exhausted != "abort":  # a hold repeats the last executed command
+            self.in_keys = list(dict.fromkeys([*self.in_keys, LAST_COMMAND_KEY]))
+        self.on_exhausted = on_exhausted
+        self.hold_steps = int(hold_steps)
         self.reviewer = reviewer
         self.inputs = inputs
         self.max_resamples = max_resamples
@@ -502,6 +541,7 @@ class ProposalReviewPlanner(_PlannerBase):
         instructions = _instructions(tensordict)
         chunks = torch.zeros(B, HORIZON, self.action_dim)
         decisions = [self._new_decision(tensordict, b) for b in range(B)]
+        proposed: list[list] = [[] for _ in range(B)]  # each element's chunks, one per attempt (None: none)
         pending = list(range(B))
         for attempt in range(1 + self.max_resamples):
             # same context (the observation rows) and settings; only the attempt index changes
@@ -537,6 +577,7 @@ class ProposalReviewPlanner(_PlannerBase):
                                       exception=f"invalid: {type(e).__name__}: {e}", cancelled=(),
                                       proposal_latency_s=lat, review_latency_s=0.0)
                     chunks[b] = chunk  # the latest proposal (executed only if approved)
+                proposed[b].append(chunk)
                 self._keep(att, chunk, previews)
                 decisions[b].attempts.append(att)
                 if att.k > 0:
@@ -546,6 +587,29 @@ class ProposalReviewPlanner(_PlannerBase):
             pending = still
             if not pending:
                 break
-        for b in pending:  # 1 + max_resamples unapproved proposals: the episode ends here
-            decisions[b].aborted = True
+        for b in pending:  # 1 + max_resamples unapproved proposals: the episode ends here, or a fallback
+            d = decisions[b]
+            if self.on_exhausted == "abort" or d.attempts[-1].exception is not None:
+                d.aborted = True
+                continue
+            self._fallback(tensordict, b, d, proposed[b], chunks)
         return self._write(tensordict, chunks, decisions)
+
+    def _fallback(self, td: TensorDictBase, b: int, d: Decision, proposed: list, chunks: torch.Tensor) -> None:
+        """``on_exhausted`` "best" / "hold" for element ``b``: write the chunk it executes into
+        ``chunks[b]`` and record the fallback and its k on ``d``."""
+        if self.on_exhausted == "best":
+            # faulted proposals withhold execution: only valid reviews compete
+            ks = [best_prefix(a.statuses) if a.exception is None and c is not None else 0
+                  for a, c in zip(d.attempts, proposed)]
+            i = max(range(len(ks)), key=lambda j: (ks[j], -j))  # the longest; the earliest of equals
+            if ks[i] > 0:
+                chunks[b] = proposed[i]
+                d.k, d.fallback, d.fallback_attempt = ks[i], "best", i
+                return
+        last = td.get(LAST_COMMAND_KEY, None)
+        if last is None:
+            raise KeyError(f"{LAST_COMMAND_KEY!r}: on_exhausted={self.on_exhausted!r} holds the last executed "
+                           "command; add pact_rl.envs.commands.LastCommand to the env (make_worker_env does)")
+        chunks[b] = last[b].detach().to(torch.float32).cpu().reshape(1, -1).expand(HORIZON, -1)
+        d.k, d.fallback = self.hold_steps, "hold"

@@ -513,6 +513,7 @@ class _Trace:
         self.max_stage = 0
         self.ended = False  # the episode ended (success or divergence) before the chunk's end
         self.stride = 1  # env steps per policy step: checkpoint h ends at env step h * stride
+        self.privileged: dict | None = None  # the checked request facts (ReplayReviewer.trace sets them)
 
     @property
     def n_steps(self) -> int:
@@ -529,9 +530,32 @@ class ReplayReviewer(Reviewer):
 
     1. **divergence** — the physics diverged (the env's ``diverged`` flag) → R;
     2. **collision** — a contact between geoms of the two arms (arm–arm) or between an arm and the
-       table (arm–table) penetrating deeper than ``collision_threshold`` metres → R. (Scripted
-       experts stay below 0.6 mm — finger-to-finger hand-overs — so the 2 mm default separates
-       grazing from crashes; joint noise of 0.15 rad gives 17–90 mm.);
+       table (arm–table) → R when its depth at step s (the deepest contact of that kind) exceeds a
+       baseline by more than ``collision_threshold`` metres. ``collision_baseline`` sets the
+       baseline:
+
+       * ``"hold"`` (default) — the deeper of the contact at the decision state (step 0) and the
+         contact at the same step s of the **hold counterfactual**: the same decision state
+         replayed for the same 16·S env steps with the actuator targets held where they are (the
+         last executed command repeated, what PR's ``on_exhausted="hold"`` fallback does; replayed
+         once per decision state and cached, and only when a contact exceeds the threshold above
+         the decision state's: a chunk without contacts costs no second replay);
+       * ``"start"`` — the contact at the decision state;
+       * ``"none"`` — 0: the absolute depth (the rule before the baseline; an arm–arm contact that
+         is already 2 mm deep at the decision state vetoes every proposal).
+
+       Why a baseline: a contact present at the decision state is not the proposal's failure. In
+       ``transfer_cube`` the two grippers meet by design at the hand-over, and a policy (or the
+       scripted expert plus 0.02 rad of noise) arrives there with the fingers 2–9 mm into each
+       other: under ``"none"`` every resample was vetoed at step 1–3 and the episode aborted
+       (7 of the 11 retry-exhausted episodes of 100 seeds of the shipped policy). ``"start"``
+       exempts a contact that is already as deep; ``"hold"`` also exempts one that is
+       *unavoidable* — the arms were already closing in at step 0 and doing nothing would press
+       them as deep — and counts only what the proposal adds over the better of the two
+       alternatives the robot has (stay where it was handed the state, or hold the command).
+       The contacts compared are the deepest of each kind at that step, whatever geoms touch.
+       (Scripted experts stay below 0.6 mm — finger-to-finger hand-overs — so the 2 mm default
+       separates grazing from crashes; joint noise of 0.15 rad gives 17–90 mm.);
     3. **drop** (``drop_check``) — the task's stage falls below the highest stage reached so far
        in the prefix (decision state included) *while* an object that touched a finger earlier in
        the prefix has touched no finger for the last ``drop_steps`` steps (default 3: a grasp that
@@ -539,7 +563,11 @@ class ReplayReviewer(Reviewer):
        ``drop_speed`` m/s over them → R, at the step that confirms it. An object already
        falling faster than ``drop_speed`` at the decision state was released by an earlier chunk: its
        fall is not this proposal's drop (no proposal can undo it, and vetoing every resample would
-       abort the episode), unless a finger touches it again during the prefix. Both halves are
+       abort the episode), unless a finger touches it again during the prefix. With
+       ``drop_baseline="hold"`` (default) an object that the hold counterfactual drops too, by the
+       same rule within its 16·S steps, was already lost at the decision state (a slipping grasp)
+       and its drop is not counted either; ``drop_baseline="start"`` is the rule without that
+       exemption. Both halves are
        needed: stage flicker during hand-overs, and deliberate releases over a bin (stage does not
        fall), are not drops. A prop dropped mid-air in ``sorting`` lowers no stage and is not
        detected (it then fails the progress test at most);
@@ -554,24 +582,35 @@ class ReplayReviewer(Reviewer):
        blocked at 4 for every h (nothing in the chunk can be vouched for; the controller treats U
        like R, and the diagnostics count it as failed).
 
-    Otherwise A. ``reason`` names the predicate, the step and the measured value. A chunk that
-    ends the episode early by success is judged on the steps it ran.
+    Otherwise A. ``reason`` names the predicate, the step, the measured value and what it was
+    compared to (a collision: its depth, the baseline's parts and the threshold); an A whose
+    prefix had a contact or a drop the baseline exempted says so after ``"not counted:"``. Steps
+    in reasons are env steps of the chunk, 1-based (policy step j ends at env step j·S). A chunk
+    that ends the episode early by success is judged on the steps it ran.
     """
 
     GRIP_MARGIN = 0.1
+    COLLISION_BASELINES = ("hold", "start", "none")
+    DROP_BASELINES = ("hold", "start")
     privileged = True  # it replays the proposal in a simulator: state no deployed reviewer has
 
     def __init__(self, *, progress_required: bool = True, collision_threshold: float = 0.002,
                  drop_check: bool = True, drop_speed: float = 0.05, drop_steps: int = 3,
-                 progress_margin: float = 0.005,
-                 cache_size: int = 64):
+                 progress_margin: float = 0.005, collision_baseline: str = "hold",
+                 drop_baseline: str = "hold", cache_size: int = 64):
         for name, v in (("collision_threshold", collision_threshold), ("drop_speed", drop_speed),
                         ("progress_margin", progress_margin)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ValueError(f"{name}: expected a positive number, got {v!r}")
+        for name, v, choices in (("collision_baseline", collision_baseline, self.COLLISION_BASELINES),
+                                 ("drop_baseline", drop_baseline, self.DROP_BASELINES)):
+            if v not in choices:
+                raise ValueError(f"{name}: expected one of {list(choices)}, got {v!r}")
         self.progress_required = bool(progress_required)
         self.collision_threshold = float(collision_threshold)
+        self.collision_baseline = collision_baseline
         self.drop_check = bool(drop_check)
+        self.drop_baseline = drop_baseline
         self.drop_speed = float(drop_speed)
         if isinstance(drop_steps, bool) or not isinstance(drop_steps, int) or drop_steps < 1:
             raise ValueError(f"drop_steps: expected an int >= 1, got {drop_steps!r}")
@@ -580,18 +619,21 @@ class ReplayReviewer(Reviewer):
         self._replayers: dict[tuple, tuple] = {}  # config -> (SimReplayer, _Scene, lock)
         self._lock = threading.Lock()
         self._cache: OrderedDict[str, _Trace] = OrderedDict()
+        self._holds: OrderedDict[str, _Trace] = OrderedDict()  # decision state -> hold counterfactual
         self._cache_size = int(cache_size)
 
     def config(self) -> dict:
         return {"progress_required": self.progress_required, "collision_threshold": self.collision_threshold,
                 "drop_check": self.drop_check, "drop_speed": self.drop_speed, "drop_steps": self.drop_steps,
-                "progress_margin": self.progress_margin}
+                "progress_margin": self.progress_margin, "collision_baseline": self.collision_baseline,
+                "drop_baseline": self.drop_baseline}
 
     def __repr__(self) -> str:
         return (f"ReplayReviewer(progress_required={self.progress_required}, "
                 f"collision_threshold={self.collision_threshold:g}, drop_check={self.drop_check}, "
                 f"drop_speed={self.drop_speed:g}, drop_steps={self.drop_steps}, "
-                f"progress_margin={self.progress_margin:g})")
+                f"progress_margin={self.progress_margin:g}, collision_baseline={self.collision_baseline!r}, "
+                f"drop_baseline={self.drop_baseline!r})")
 
     # ------------------------------------------------------------------ inputs
     @staticmethod
@@ -627,13 +669,17 @@ class ReplayReviewer(Reviewer):
             return self._replayers[cfg]
 
     @staticmethod
-    def _key(p: dict) -> str:
+    def _key(p: dict, *, actions: bool = True) -> str:
+        """The content key of a chunk (``actions=False``: of its decision state and length)."""
         h = hashlib.sha1()
         for k in ("task", "variant", "action_mode", "episode_seed", "step", "action_stride"):
             h.update(repr(p[k] if not hasattr(p[k], "item") else np.asarray(p[k]).tolist()).encode())
         h.update(repr(p.get("instructions", "train")).encode())
         h.update(p["sim_state"].tobytes())
-        h.update(p["actions"].tobytes())
+        if actions:
+            h.update(p["actions"].tobytes())
+        else:
+            h.update(repr(p["actions"].shape).encode())
         return h.hexdigest()
 
     # ------------------------------------------------------------------ replay
@@ -663,69 +709,178 @@ class ReplayReviewer(Reviewer):
         state = np.asarray(obs["state"])
         tr.grip_open.append(np.array([state[6], state[13]]))
 
-    def trace(self, privileged: dict) -> _Trace:
-        """Replay the whole 16-action chunk once (cached by its content) and record the signals."""
-        p = self._check_privileged(privileged)
-        key = self._key(p)
+    def _cached(self, cache: OrderedDict, key: str, p: dict, replay) -> _Trace:
+        """``cache[key]``, or ``replay(rep, scene, p)`` on the replayer of ``p`` (one replay per
+        key, whatever threads ask for it at once)."""
         with self._lock:
-            if key in self._cache:
-                self._cache.move_to_end(key)
-                return self._cache[key]
+            if key in cache:
+                cache.move_to_end(key)
+                return cache[key]
         rep, scene, lock = self._replayer(p)
         with lock:
             with self._lock:  # another thread may have replayed it meanwhile
-                if key in self._cache:
-                    return self._cache[key]
-            tr = _Trace()
-            tr.max_stage = rep.env.task.max_stage
-            tr.stride = p["action_stride"]
-            ts = rep.restore(p["episode_seed"], p["sim_state"], p["step"])
-            self._observe(rep.env, scene, ts.observation, tr)
-            tr.obj_vz0 = rep.env.physics.data.qvel[scene.obj_vz_dof].copy()
-            if tr.stage[0] < tr.max_stage and not tr.diverged[0]:
-                for a in p["actions"]:  # step by step: the contacts are read from the live physics
-                    ts = rep.env.step(a)
-                    self._observe(rep.env, scene, ts.observation, tr)
-                    if ts.last():
-                        tr.ended = True
-                        break
+                if key in cache:
+                    return cache[key]
+            tr = replay(rep, scene, p)
         with self._lock:
-            self._cache[key] = tr
-            while len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
+            cache[key] = tr
+            while len(cache) > self._cache_size:
+                cache.popitem(last=False)
         return tr
 
+    def _replay(self, rep, scene: _Scene, p: dict, actions) -> _Trace:
+        """Restore the decision state of ``p`` and step through ``actions`` (``None``: hold the
+        actuator targets of the decision state for as many steps as ``p`` has actions)."""
+        tr = _Trace()
+        tr.max_stage = rep.env.task.max_stage
+        tr.stride = p["action_stride"]
+        ts = rep.restore(p["episode_seed"], p["sim_state"], p["step"])
+        self._observe(rep.env, scene, ts.observation, tr)
+        tr.obj_vz0 = rep.env.physics.data.qvel[scene.obj_vz_dof].copy()
+        if tr.stage[0] >= tr.max_stage or tr.diverged[0]:
+            return tr
+        task = rep.env.task
+        if actions is None:
+            # the restored integration state holds the actuator targets (MuJoCo's ctrl) the last
+            # executed command set: skipping the task's command -> ctrl mapping holds exactly them
+            task.before_step = lambda action, physics: None
+        try:
+            for a in (p["actions"] if actions is None else actions):  # the contacts are read from the live physics
+                ts = rep.env.step(a)
+                self._observe(rep.env, scene, ts.observation, tr)
+                if ts.last():
+                    tr.ended = True
+                    break
+        finally:
+            if actions is None:
+                del task.before_step  # back to the class's method
+        return tr
+
+    def trace(self, privileged: dict) -> _Trace:
+        """Replay the whole 16-action chunk once (cached by its content) and record the signals."""
+        p = self._check_privileged(privileged)
+        tr = self._cached(self._cache, self._key(p), p, lambda rep, scene, q: self._replay(rep, scene, q, q["actions"]))
+        tr.privileged = p  # for the hold counterfactual, replayed when a baseline needs it
+        return tr
+
+    def hold_trace(self, privileged: dict) -> _Trace:
+        """The hold counterfactual of a decision state: the same state replayed for the chunk's
+        16·S env steps with the actuator targets held (the last executed command repeated),
+        cached per decision state (every resample of a decision shares it)."""
+        p = self._check_privileged(privileged)
+        return self._cached(self._holds, self._key(p, actions=False), p,
+                            lambda rep, scene, q: self._replay(rep, scene, q, None))
+
     # ------------------------------------------------------------------ judging
-    def _failure(self, tr: _Trace):
-        """(step, reason) of the first failing step of the replayed chunk, or None. Every predicate
-        at step s uses steps ≤ s only, so the prefix h fails exactly when step ≤ h."""
+    def _hold(self, tr: _Trace) -> _Trace | None:
+        p = getattr(tr, "privileged", None)
+        return None if p is None else self.hold_trace(p)
+
+    def _drops(self, tr: _Trace):
+        """Per step s (1-based; index 0 unused): the objects whose drop the rule confirms at s."""
         from pact_rl.envs.constants import CONTROL_DT
 
+        n_obj = len(tr.obj_finger[0])
         # an object already falling at the decision state was released before this proposal: its
         # fall is not this proposal's drop (unless a finger touches it again during the prefix)
-        already = tr.obj_vz0 < -self.drop_speed if len(tr.obj_vz0) == len(tr.obj_finger[0]) else False
+        already = tr.obj_vz0 < -self.drop_speed if len(tr.obj_vz0) == n_obj else np.zeros(n_obj, bool)
         ever_held = tr.obj_finger[0] & ~already
         best = tr.stage[0]
+        out = [np.zeros(n_obj, bool)]
         for s in range(1, tr.n_steps + 1):
-            if tr.diverged[s]:
-                return s, f"divergence: the physics diverged at step {s}"
-            if tr.pen_arm_arm[s] > self.collision_threshold:
-                return s, (f"collision: arm-arm contact {tr.pen_arm_arm[s] * 1e3:.1f} mm deep at step {s} "
-                           f"(threshold {self.collision_threshold * 1e3:g} mm)")
-            if tr.pen_arm_table[s] > self.collision_threshold:
-                return s, (f"collision: arm-table contact {tr.pen_arm_table[s] * 1e3:.1f} mm deep at step {s} "
-                           f"(threshold {self.collision_threshold * 1e3:g} mm)")
-            if self.drop_check and tr.stage[s] < best and s >= self.drop_steps:
+            falling = np.zeros(n_obj, bool)
+            if tr.stage[s] < best and s >= self.drop_steps:
                 w = self.drop_steps  # released for w consecutive steps and falling over them
                 free = ~np.stack(tr.obj_finger[s - w + 1: s + 1]).any(0)
                 vz = (tr.obj_pos[s][:, 2] - tr.obj_pos[s - w][:, 2]) / (w * CONTROL_DT)
                 falling = ever_held & free & (vz < -self.drop_speed)
-                if falling.any():
-                    return s, (f"drop: stage fell {best} -> {tr.stage[s]} by step {s} with an object released "
-                               f"for {w} steps, falling at {-vz[falling].max():.2f} m/s")
+            out.append(falling)
             best = max(best, tr.stage[s])
             ever_held |= tr.obj_finger[s]
-        return None
+        return out
+
+    def _collision(self, tr: _Trace, s: int, kind: str, name: str, hold):
+        """``(reason, note)`` for the deepest ``kind`` contact (trace field ``name``) at step
+        ``s``: the R reason where it counts, else the note of what the baseline exempted (both
+        ``None`` within the threshold anyway). ``hold()`` gives the hold counterfactual."""
+        thr, d = self.collision_threshold, getattr(tr, name)[s]
+        if d <= thr:
+            return None, None
+        if self.collision_baseline == "none":
+            return (f"collision: {kind} contact {d * 1e3:.1f} mm deep at step {s} "
+                    f"(threshold {thr * 1e3:g} mm)"), None
+        d0 = getattr(tr, name)[0]
+        if self.collision_baseline == "start" or d - d0 <= thr:  # no counterfactual needed
+            if d - d0 > thr:
+                return (f"collision: {kind} contact {d * 1e3:.1f} mm deep at step {s}, "
+                        f"{(d - d0) * 1e3:.1f} mm deeper than at the decision state ({d0 * 1e3:.1f} mm; "
+                        f"threshold {thr * 1e3:g} mm)"), None
+            return None, (f"{kind} contact {d * 1e3:.1f} mm at step {s}, {d0 * 1e3:.1f} mm at the decision "
+                          f"state (threshold {thr * 1e3:g} mm over it)")
+        h = hold()
+        # a trace without its request facts (built by hand) has no counterfactual: the start baseline;
+        # a hold that ended early (success) keeps its last contact
+        hd = d0 if h is None else getattr(h, name)[min(s, h.n_steps)]
+        base = max(d0, hd)
+        if d - base > thr:
+            return (f"collision: {kind} contact {d * 1e3:.1f} mm deep at step {s}, {(d - base) * 1e3:.1f} mm "
+                    f"deeper than the baseline {base * 1e3:.1f} mm (the deeper of {d0 * 1e3:.1f} mm at the "
+                    f"decision state and {hd * 1e3:.1f} mm at step {s} holding the last command; threshold "
+                    f"{thr * 1e3:g} mm)"), None
+        return None, (f"{kind} contact {d * 1e3:.1f} mm at step {s}, {hd * 1e3:.1f} mm holding the last "
+                      f"command, {d0 * 1e3:.1f} mm at the decision state (threshold {thr * 1e3:g} mm over "
+                      f"the deeper)")
+
+    def _scan(self, tr: _Trace):
+        """``(failure, notes)``: failure = (step, reason) of the first failing step of the replayed
+        chunk, or None; notes = ``{kind: (step, text)}``, the first contact / drop of each kind a
+        baseline exempted before it. Every predicate at step s uses steps ≤ s of the proposal's
+        replay only (the hold counterfactual replays the decision state, not the proposal), so
+        the prefix h fails exactly when step ≤ h."""
+        from pact_rl.envs.constants import CONTROL_DT
+
+        notes: dict[str, tuple[int, str]] = {}
+        held: list = []  # the hold counterfactual, replayed (or read from its cache) on first need
+
+        def hold():
+            if not held:
+                held.append(self._hold(tr))
+            return held[0]
+
+        drops = self._drops(tr) if self.drop_check else None
+        lost = h_drops = None  # [n_obj] the objects the hold counterfactual drops too, [n+1, n_obj] its drops
+        for s in range(1, tr.n_steps + 1):
+            if tr.diverged[s]:
+                return (s, f"divergence: the physics diverged at step {s}"), notes
+            for kind, name in (("arm-arm", "pen_arm_arm"), ("arm-table", "pen_arm_table")):
+                reason, note = self._collision(tr, s, kind, name, hold)
+                if reason is not None:
+                    return (s, reason), notes
+                if note is not None:
+                    notes.setdefault(kind, (s, note))
+            if drops is None or not drops[s].any():
+                continue
+            falling = drops[s].copy()
+            if self.drop_baseline == "hold":
+                if lost is None:
+                    h = hold()
+                    h_drops = np.stack(self._drops(h)) if h is not None and h.n_steps else None  # [n+1, n_obj]
+                    lost = np.zeros_like(falling) if h_drops is None else h_drops.any(0)
+                if (falling & lost).any():
+                    o = int(np.flatnonzero(falling & lost)[0])
+                    notes.setdefault("drop", (s, f"drop at step {s} of an object the hold counterfactual drops "
+                                                 f"too (at step {int(h_drops[:, o].argmax())})"))
+                falling &= ~lost
+            if falling.any():
+                w = self.drop_steps
+                vz = (tr.obj_pos[s][:, 2] - tr.obj_pos[s - w][:, 2]) / (w * CONTROL_DT)
+                return (s, (f"drop: stage fell {max(tr.stage[:s])} -> {tr.stage[s]} by step {s} with an object "
+                            f"released for {w} steps, falling at {-vz[falling].max():.2f} m/s")), notes
+        return None, notes
+
+    def _failure(self, tr: _Trace):
+        """(step, reason) of the first failing step of the replayed chunk, or None (:meth:`_scan`)."""
+        return self._scan(tr)[0]
 
     def _progress(self, tr: _Trace, n: int) -> str | None:
         """Why steps 0..n of the replay count as progress, or None (measures are maxima over the
@@ -757,18 +912,21 @@ class ReplayReviewer(Reviewer):
         step ``ceil(s / stride)``."""
         if h not in CHECKPOINTS:
             raise ValueError(f"h: expected one of {list(CHECKPOINTS)}, got {h!r}")
-        fail = self._failure(tr)
+        fail, notes = self._scan(tr)
         if fail is not None and fail[0] <= h * tr.stride:
             step, reason = fail
             return ReviewAnswer("R", _ceil_checkpoint(math.ceil(step / tr.stride)), reason)
+        kept = [text for step, text in notes.values() if step <= h * tr.stride]  # exempted within the prefix
+        exempt = f"; not counted: {'; '.join(kept)}" if kept else ""
         if self.progress_required:
             safe = tr.n_steps if fail is None else fail[0] - 1  # the chunk's steps before any failure
             why = self._progress(tr, safe)
             if why is None:
                 return ReviewAnswer("U", CHECKPOINTS[0], f"no progress: no stage increase, approach, carried "
                                                          f"motion or gripper actuation in {safe} safe steps")
-            return ReviewAnswer("A", None, f"progress ({why}); no divergence, collision or drop by step {h}")
-        return ReviewAnswer("A", None, f"no divergence, collision or drop by step {h}")
+            return ReviewAnswer("A", None, f"progress ({why}); no divergence, collision or drop by step "
+                                           f"{h * tr.stride}{exempt}")
+        return ReviewAnswer("A", None, f"no divergence, collision or drop by step {h * tr.stride}{exempt}")
 
     def label_prefixes(self, privileged: dict) -> dict[int, ReviewAnswer]:
         """``{h: ReviewAnswer}`` for every checkpoint, from one 16-step replay."""
@@ -786,3 +944,4 @@ class ReplayReviewer(Reviewer):
                 rep.close()
             self._replayers.clear()
             self._cache.clear()
+            self._holds.clear()

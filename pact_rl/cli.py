@@ -485,6 +485,7 @@ def cmd_evaluate(args) -> int:
                          max_steps=args.max_steps, variant=args.variant, cameras=tuple(args.cameras),
                          image_size=args.image_size, action_mode=args.action_mode,
                          inputs=args.inputs, max_resamples=args.max_resamples,
+                         on_exhausted=args.on_exhausted, hold_steps=args.hold_steps,
                          deadline_s=args.deadline_s, progress=not args.quiet, overwrite=args.overwrite,
                          preflight=args.preflight, allow_task_mismatch=args.allow_task_mismatch)
         info = evaluate(cfg)
@@ -505,6 +506,9 @@ def cmd_evaluate(args) -> int:
     print(f"decisions={a['decisions']} mean approved horizon="
           f"{'-' if mah is None else f'{mah:.2f}'} proposals/decision={'-' if ppd is None else f'{ppd:.2f}'}")
     print(f"terminations: {a['terminations']}  technical faults: {a['technical_faults']}")
+    if args.protocol == "pr" and args.on_exhausted != "abort":
+        print(f"on exhausted budgets ({args.on_exhausted}): fallbacks {a['fallbacks']} in "
+              f"{a['episodes_with_fallback']} episode(s)")
     checkpoint = info["provenance"]["checkpoint"]
     if checkpoint is not None and checkpoint["task"] is None:
         print(f"task: {checkpoint['task_check']}")
@@ -913,6 +917,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-resamples", type=int_at_least(0), default=3,
                    help="pr: fresh proposals after one with k = 0 (vetoed or withheld) before the episode aborts "
                         "as a failure")
+    p.add_argument("--on-exhausted", default="abort", choices=("abort", "best", "hold"),
+                   help="pr: what a decision does once 1 + --max-resamples proposals went unapproved: abort (end the "
+                        "episode as a failure, the paper's rule), best (execute the proposal whose first "
+                        "non-approved checkpoint is latest, up to it; hold if none approves h=4), hold (repeat the "
+                        "last executed command for --hold-steps policy steps, then re-plan)")
+    p.add_argument("--hold-steps", type=int, default=4, choices=(4, 8, 12, 16),
+                   help="pr, --on-exhausted hold/best: policy steps a hold lasts (4: the shortest prefix PR "
+                        "executes; 16: a whole chunk)")
     p.add_argument("--deadline-s", type=float, default=30.0,
                    help="deadline of each review request, from when it starts (seconds)")
     run_args(p, max_steps=400)

@@ -19,7 +19,8 @@ ev = importlib.import_module("pact_rl.collectors.evaluate")
 
 SMALL = dict(task="transfer_cube", image_size=32, max_steps=20, progress=False)
 EPISODE_KEYS = {"index", "seed", "episode_seed", "instruction", "success", "steps", "max_stage", "sum_reward",
-                "max_reward", "aborted", "diverged", "exception", "termination", "recording", "decisions"}
+                "max_reward", "aborted", "diverged", "exception", "termination", "fallbacks", "recording",
+                "decisions"}  # fallbacks: the on_exhausted fallbacks an episode executed (test_on_exhausted.py)
 
 
 def test_same_seeds_across_protocols_and_complete_eval_info(tmp_path):

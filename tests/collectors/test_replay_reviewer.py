@@ -1,6 +1,7 @@
 """ReplayReviewer: each predicate on a chunk built to trigger it, in transfer_cube (no cameras)."""
 
 import copy
+import re
 
 import numpy as np
 import pytest
@@ -158,3 +159,141 @@ def test_bad_privileged_is_a_clear_error(rv, env):
     # through review_proposal a missing snapshot is a counted fault, never a crash
     pr = review_proposal(rv, instruction="x", current={"top": img}, previews={"top": np.zeros((16, 3, 8, 8), np.uint8)})
     assert pr.k == 0 and pr.exception.startswith("invalid:") and len(pr.faults) == 4
+
+
+# ---------------------------------------------------------------- baselines: judge the proposal, not the state
+@pytest.fixture(scope="module")
+def ee_env():
+    e = make_dm_env(TASK, cameras=(), seed=0, action_mode="ee")
+    yield e
+    e.close()
+
+
+def meet(ee, left_x=0.0, right_x=0.0):
+    """An ee command that sends the two grippers towards (x, 0.5, 0.25)."""
+    a = ee.copy()
+    a[0:3], a[8:11] = (left_x, 0.5, 0.25), (right_x, 0.5, 0.25)
+    return a
+
+
+def after(env, command, steps):
+    """``env`` reset, then ``command`` executed ``steps`` times; returns the start ee pose."""
+    ee = env.reset().observation["ee_pose"].copy()
+    for _ in range(steps):
+        env.step(command(ee))
+    return ee
+
+
+def labels_by_baseline(p, **kw):
+    out = {}
+    for base in ReplayReviewer.COLLISION_BASELINES:
+        r = ReplayReviewer(progress_required=False, collision_baseline=base, **kw)
+        out[base] = r.label_prefixes(p), r
+    return out
+
+
+def test_a_contact_already_as_deep_at_the_decision_state_is_not_the_proposals(ee_env):
+    """The grippers pressed together for 10 steps (~26 mm deep): repeating the command keeps the
+    contact as deep. The old absolute rule vetoes it at step 1; both baselines let it through and
+    the reason says what they did not count."""
+    ee = after(ee_env, meet, 10)
+    by = labels_by_baseline(privileged(ee_env, np.tile(meet(ee), (16, 1))))
+    none, start, hold = (by[b][0] for b in ("none", "start", "hold"))
+    assert summary(none) == {h: ("R", 4) for h in (4, 8, 12, 16)}
+    assert re.fullmatch(r"collision: arm-arm contact \d+\.\d mm deep at step 1 \(threshold 2 mm\)", none[4].reason)
+    for labels in (start, hold):
+        assert summary(labels) == {h: ("A", None) for h in (4, 8, 12, 16)}
+        assert re.search(r"; not counted: arm-arm contact \d+\.\d mm at step 1, \d+\.\d mm at the decision state "
+                         r"\(threshold 2 mm over it\)$", labels[4].reason), labels[4].reason
+    assert len(by["hold"][1]._holds) == 0  # within the threshold of step 0: no counterfactual needed
+
+
+def test_an_unavoidable_contact_counts_under_start_but_not_under_hold(ee_env):
+    """One step after the command to meet, the arms touch nothing yet but are closing in: any
+    proposal that keeps the command, and holding it, hit ~60 mm at step 1. Only the hold
+    counterfactual sees that the contact was coming whatever the proposal does."""
+    ee = after(ee_env, meet, 1)
+    p = privileged(ee_env, np.tile(meet(ee), (16, 1)))
+    by = labels_by_baseline(p)
+    start, hold = by["start"][0], by["hold"][0]
+    assert summary(start) == {h: ("R", 4) for h in (4, 8, 12, 16)}
+    assert re.fullmatch(r"collision: arm-arm contact (\d+\.\d) mm deep at step 1, \1 mm deeper than at the "
+                        r"decision state \(0\.0 mm; threshold 2 mm\)", start[4].reason), start[4].reason
+    assert summary(hold) == {h: ("A", None) for h in (4, 8, 12, 16)}
+    m = re.search(r"not counted: arm-arm contact (\d+\.\d) mm at step 1, (\d+\.\d) mm holding the last command, "
+                  r"0\.0 mm at the decision state", hold[4].reason)
+    assert m and abs(float(m.group(1)) - float(m.group(2))) <= 2, hold[4].reason
+    rv = by["hold"][1]
+    assert rv.hold_trace(p).pen_arm_arm[1] > 0.02 and len(rv._holds) == 1
+
+
+def test_a_contact_the_proposal_makes_is_rejected_under_every_baseline(ee_env):
+    """Arms at rest 40 cm apart, no contact: a proposal that drives the grippers into each other
+    is a collision whatever the baseline (holding touches nothing)."""
+    ee = after(ee_env, lambda e: meet(e, -0.2, 0.2), 40)
+    p = privileged(ee_env, np.tile(meet(ee), (16, 1)))
+    by = labels_by_baseline(p)
+    for base, (labels, rv) in by.items():
+        assert summary(labels) == {h: ("R", 4) for h in (4, 8, 12, 16)}, base
+        assert labels[4].reason.startswith("collision: arm-arm contact") and "at step 1" in labels[4].reason
+    assert by["hold"][0][4].reason.endswith("deeper than the baseline 0.0 mm (the deeper of 0.0 mm at the decision "
+                                           "state and 0.0 mm at step 1 holding the last command; threshold 2 mm)")
+    # one counterfactual per decision state: another proposal from the same state reuses it
+    rv = by["hold"][1]
+    first = rv.hold_trace(p)
+    rv.label_prefixes(dict(p, actions=np.tile(meet(ee, -0.01, 0.01), (16, 1))))
+    assert len(rv._holds) == 1 and rv.hold_trace(p) is first
+
+
+def test_the_hold_counterfactual_holds_the_executed_command(env):
+    """In joint mode holding the actuator targets is repeating the last executed command: the
+    counterfactual replay equals replaying that command."""
+    ts = env.reset()
+    expert = make_expert(env)
+    for _ in range(30):
+        a = expert.act(ts)
+        ts = env.step(a)
+    rv = ReplayReviewer()
+    p = privileged(env, np.tile(a, (16, 1)))
+    hold, repeat = rv.hold_trace(p), rv.trace(p)
+    np.testing.assert_allclose(np.stack(hold.grip_pos), np.stack(repeat.grip_pos), atol=1e-9)
+    np.testing.assert_allclose(np.stack(hold.grip_open), np.stack(repeat.grip_open), atol=1e-9)
+    # and the replayer's env is back to mapping commands after it
+    assert "before_step" not in vars(rv._replayers[(TASK, "clean", "joint", "train")][0].env.task)
+    rv.close()
+
+
+def test_a_drop_the_hold_counterfactual_makes_too_is_not_counted():
+    """The right gripper holds the lifted cube; one step of opening it a little (0.66) leaves stage
+    2 but the cube already slipping: holding that command drops it as surely as the proposal."""
+    env = make_dm_env(TASK, cameras=(), seed=0)  # its first episode (the module's env has moved on)
+    ts = env.reset()
+    expert = make_expert(env)
+    while int(ts.observation["stage"]) < 2:
+        ts = env.step(expert.act(ts))
+    for _ in range(10):
+        ts = env.step(expert.act(ts))
+    a = ts.observation["state"].copy()
+    a[13] = 0.66
+    assert int(env.step(a).observation["stage"]) == 2
+    p = privileged(env, np.tile(a, (16, 1)))
+    start = ReplayReviewer(progress_required=False, drop_baseline="start").label_prefixes(p)
+    assert summary(start) == {h: ("R", 4) for h in (4, 8, 12, 16)}
+    assert re.fullmatch(r"drop: stage fell 2 -> 0 by step 3 with an object released for 3 steps, falling at "
+                        r"\d\.\d\d m/s", start[4].reason)
+    hold = ReplayReviewer(progress_required=False).label_prefixes(p)
+    env.close()
+    assert summary(hold) == {h: ("A", None) for h in (4, 8, 12, 16)}
+    assert hold[4].reason.endswith("not counted: drop at step 3 of an object the hold counterfactual drops too "
+                                   "(at step 3)")
+
+
+def test_baseline_options_are_checked_and_recorded():
+    with pytest.raises(ValueError,
+                       match=r"collision_baseline: expected one of \['hold', 'start', 'none'\], got 'zero'"):
+        ReplayReviewer(collision_baseline="zero")
+    with pytest.raises(ValueError, match=r"drop_baseline: expected one of \['hold', 'start'\], got 'none'"):
+        ReplayReviewer(drop_baseline="none")
+    r = ReplayReviewer()
+    assert r.config()["collision_baseline"] == "hold" and r.config()["drop_baseline"] == "hold"
+    assert repr(r).endswith("collision_baseline='hold', drop_baseline='hold')")
