@@ -18,7 +18,7 @@ from pact_rl.collectors.review import review_proposal
 from pact_rl.modules.reviewers import VLMReviewer
 from tests.collectors.openai_server import OpenAIServer, Reply, answer, request_horizon, request_text
 
-N_PROPOSALS = 260  # × 4 = 1,040 requests
+N_PROPOSALS = 300  # × 4 = 1,200 requests, less those cancelled before they were sent (after a veto at 4)
 CLIENT_TIMEOUT_S = 2.0  # generous: a loaded 2-core CI box must not time out valid answers (1.0 s did, once, in a full run on an AVX2 AMD EPYC)
 DEADLINE_S = 6.0
 FAULTS = {  # name: (probability per request, kind the controller must report)
@@ -98,6 +98,10 @@ def test_fault_injection(monkeypatch):
             reviews = list(outer.map(one, range(N_PROPOSALS)))
         n_requests = server.count
 
+    # every request is sent except those a veto at 4 cancelled before they started (timing: on a
+    # fast CPU most of the up-to-3 cancelled requests of a vetoed proposal never reach the server)
+    cancelled = sum(len(pr.cancelled) for pr in reviews)
+    assert 4 * N_PROPOSALS - cancelled <= n_requests <= 4 * N_PROPOSALS
     assert n_requests >= 1000
     seen_faults = injected_seen = executed = 0
     kinds_seen: dict[str, int] = {}
