@@ -878,10 +878,6 @@ class ReplayReviewer(Reviewer):
                             f"released for {w} steps, falling at {-vz[falling].max():.2f} m/s")), notes
         return None, notes
 
-    def _failure(self, tr: _Trace):
-        """(step, reason) of the first failing step of the replayed chunk, or None (:meth:`_scan`)."""
-        return self._scan(tr)[0]
-
     def _progress(self, tr: _Trace, n: int) -> str | None:
         """Why steps 0..n of the replay count as progress, or None (measures are maxima over the
         window, so progress by n implies progress by any later step)."""
@@ -906,13 +902,14 @@ class ReplayReviewer(Reviewer):
             return f"gripper actuated by {dg:.2f}"
         return None
 
-    def judge(self, tr: _Trace, h: int) -> ReviewAnswer:
+    def judge(self, tr: _Trace, h: int, scan=None) -> ReviewAnswer:
         """The answer for the prefix of the first ``h`` policy steps (``h * stride`` env steps) of
         a replayed chunk; a failure at env step s blocks the first checkpoint at or after policy
-        step ``ceil(s / stride)``."""
+        step ``ceil(s / stride)``. ``scan``: :meth:`_scan` of ``tr`` where the caller has it
+        (one scan serves every checkpoint)."""
         if h not in CHECKPOINTS:
             raise ValueError(f"h: expected one of {list(CHECKPOINTS)}, got {h!r}")
-        fail, notes = self._scan(tr)
+        fail, notes = self._scan(tr) if scan is None else scan
         if fail is not None and fail[0] <= h * tr.stride:
             step, reason = fail
             return ReviewAnswer("R", _ceil_checkpoint(math.ceil(step / tr.stride)), reason)
@@ -931,7 +928,8 @@ class ReplayReviewer(Reviewer):
     def label_prefixes(self, privileged: dict) -> dict[int, ReviewAnswer]:
         """``{h: ReviewAnswer}`` for every checkpoint, from one 16-step replay."""
         tr = self.trace(privileged)
-        return {h: self.judge(tr, h) for h in CHECKPOINTS}
+        scan = self._scan(tr)
+        return {h: self.judge(tr, h, scan) for h in CHECKPOINTS}
 
     def review(self, request: ReviewRequest) -> ReviewAnswer:
         if request.horizon not in CHECKPOINTS:

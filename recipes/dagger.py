@@ -107,7 +107,8 @@ def rollout_command(a, policy, out: Path, seed: int) -> list[str]:
     code = ("import sys; from pact_rl.collectors.dagger import collect_dagger; "
             "r = collect_dagger(sys.argv[1], task=sys.argv[2], out=sys.argv[3], episodes=int(sys.argv[4]), "
             "seed=int(sys.argv[5]), max_steps=int(sys.argv[6]), progress=True); "
-            "print(f'wrote {len(r.episodes)} rollouts ({r.frames} frames, {r.successes} successes) to {r.root}')")
+            "print(f'wrote {len(r.episodes)} rollouts ({r.frames} frames, {r.successes} successes) to {r.root}; '"
+            "f'the expert plans took {1e3 * r.plan_cpu_s / max(r.frames, 1):.1f} ms of CPU per frame')")
     return [sys.executable, "-c", code, str(policy), a.task, str(out), str(a.episodes), str(seed), str(a.max_steps)]
 
 

@@ -35,6 +35,17 @@ _FORMAT = "pact_rl.normalizer"
 _VERSION = 1
 
 
+def _served_episodes(source: FrameSource, episodes: Sequence[int], who: str) -> list[int]:
+    """``episodes`` as a list, refused when empty or when ``source`` does not serve one of them."""
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError(f"{who} needs at least one episode")
+    missing = [e for e in episodes if e not in source.lengths]
+    if missing:
+        raise ValueError(f"episodes {missing} are not served by the source")
+    return episodes
+
+
 @dataclass(frozen=True)
 class NormalizerConfig:
     """Settings of a ``Normalizer``.
@@ -125,12 +136,7 @@ class Normalizer:
     def fit_from_source(self, source: FrameSource, key: NestedKey, episodes: Sequence[int]) -> Normalizer:
         """Fit on entry ``key`` of every frame of ``episodes`` of ``source`` (each frame once);
         pass the *training* episodes. Returns self."""
-        episodes = list(episodes)
-        if not episodes:
-            raise ValueError("fit_from_source needs at least one episode")
-        missing = [e for e in episodes if e not in source.lengths]
-        if missing:
-            raise ValueError(f"episodes {missing} are not served by the source")
+        episodes = _served_episodes(source, episodes, "fit_from_source")
         values = [source.gather(e, np.arange(source.lengths[e])).get(key) for e in episodes]
         return self.fit(torch.cat(values))
 
@@ -142,12 +148,7 @@ class Normalizer:
         each weighing ``1 / horizon`` — so every frame weighs the same, and the statistics are
         those of the windows' targets (a frame's label is a target of ``horizon`` windows; a plan
         frame's window takes its ``horizon`` targets from its plan). Returns self."""
-        episodes = list(episodes)
-        if not episodes:
-            raise ValueError("fit_action_targets needs at least one episode")
-        missing = [e for e in episodes if e not in source.lengths]
-        if missing:
-            raise ValueError(f"episodes {missing} are not served by the source")
+        episodes = _served_episodes(source, episodes, "fit_action_targets")
         values, weights = [], []
         for e in episodes:
             td = source.gather(e, np.arange(source.lengths[e]))

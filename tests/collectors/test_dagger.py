@@ -16,17 +16,8 @@ from pact_rl.data.lerobot import open_dataset
 from pact_rl.data.record import executed_actions, restore_frame
 from pact_rl.envs import make_dm_env, make_expert
 from pact_rl.errors import OutputExistsError, UsageError
+from tests.collectors.conftest import DAGGER_STEPS as STEPS  # the shared rollouts fixture
 from tests.recipe_loader import load_recipe
-
-STEPS = 48
-
-
-@pytest.fixture(scope="module")
-def rollouts(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dagger") / "rollouts"
-    report = collect_dagger("tiny-transfer-cube", task="transfer_cube", out=out, episodes=1, seed=2000,
-                            max_steps=STEPS)
-    return out, report
 
 
 def test_labels_are_the_experts_commands_at_the_visited_states(rollouts):

@@ -15,17 +15,9 @@ from pact_rl.data.lerobot import open_dataset
 from pact_rl.data.windows import PLAN_FEATURE, PLAN_KEY, DecodedFrameSource, WindowSampler, WindowSpec, plan_layout
 from pact_rl.envs import make_dm_env, make_expert
 from pact_rl.errors import UsageError
+from tests.collectors.conftest import DAGGER_STEPS as STEPS  # the shared rollouts fixture
 
-STEPS = 48
 S, H = 4, 16  # the shipped tiny policy's action_stride and horizon
-
-
-@pytest.fixture(scope="module")
-def rollouts(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dagger_plan") / "rollouts"
-    report = collect_dagger("tiny-transfer-cube", task="transfer_cube", out=out, episodes=1, seed=2000,
-                            max_steps=STEPS)
-    return out, report
 
 
 def test_the_plans_are_the_experts_open_loop_commands_from_each_state(rollouts):

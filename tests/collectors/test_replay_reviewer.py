@@ -85,13 +85,19 @@ def test_arm_arm_collision(rv):
     assert labels[16].reason.startswith("collision: arm-arm")
 
 
-def test_drop_after_lift(rv, env):
+def lifted(env):
+    """Reset ``env`` and run its expert until the cube is lifted (stage 2), then 10 steps more."""
     ts = env.reset()
     expert = make_expert(env)
     while int(ts.observation["stage"]) < 2:
         ts = env.step(expert.act(ts))
     for _ in range(10):
         ts = env.step(expert.act(ts))
+    return ts
+
+
+def test_drop_after_lift(rv, env):
+    ts = lifted(env)
     a = np.tile(ts.observation["state"], (16, 1))
     a[:, 13] = 1.0  # open the right gripper that holds the cube
     p = privileged(env, a)
@@ -267,12 +273,7 @@ def test_a_drop_the_hold_counterfactual_makes_too_is_not_counted():
     """The right gripper holds the lifted cube; one step of opening it a little (0.66) leaves stage
     2 but the cube already slipping: holding that command drops it as surely as the proposal."""
     env = make_dm_env(TASK, cameras=(), seed=0)  # its first episode (the module's env has moved on)
-    ts = env.reset()
-    expert = make_expert(env)
-    while int(ts.observation["stage"]) < 2:
-        ts = env.step(expert.act(ts))
-    for _ in range(10):
-        ts = env.step(expert.act(ts))
+    ts = lifted(env)
     a = ts.observation["state"].copy()
     a[13] = 0.66
     assert int(env.step(a).observation["stage"]) == 2
